@@ -32,7 +32,12 @@ the vertical channel
 drops the plan and tracks a vertical speed of
 ``-terminal_descent_speed_m_per_s`` (gain ``terminal_velocity_gain_per_s``)
 down to touchdown; the horizontal channel keeps tracking the plan, which
-ends at rest over the target and then holds there, and its demand is
+ends at rest over the target and then holds there, with its position
+loop's speed limited to ``terminal_horizontal_speed_max_m_per_s`` instead of
+``feedback_speed_max_m_per_s`` (a navigation fix that moves the estimate by
+several metres late in the descent must not make the lander touch down
+sliding sideways: the scene's touchdown limit is 0.5 m/s and the default
+terminal limit is half of it), and its demand is
 limited to ``terminal_tilt_max_deg`` from the vertical, keeping the
 vertical part whole. (In a weak field such as Enceladus' 0.11 m/s^2 a
 horizontal correction of a few cm/s^2 is already a large tilt, and a
@@ -44,6 +49,7 @@ cannot flip it back.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -187,13 +193,14 @@ class ControllerParams:
     terminal_descent_speed_m_per_s: float = 0.75
     terminal_velocity_gain_per_s: float = 1.0
     terminal_tilt_max_deg: float = 20.0
+    terminal_horizontal_speed_max_m_per_s: float = 0.25
     cutoff_altitude_m: float = 0.0
 
     def __post_init__(self) -> None:
         o = "ControllerParams"
         for name in ("natural_frequency_rad_per_s", "damping_ratio", "feedback_speed_max_m_per_s",
                      "feedback_accel_max_m_per_s2", "terminal_descent_speed_m_per_s",
-                     "terminal_velocity_gain_per_s"):
+                     "terminal_velocity_gain_per_s", "terminal_horizontal_speed_max_m_per_s"):
             if not _finite(o, name, getattr(self, name)) > 0:
                 raise ValueError(f"{o}.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0.0 <= _finite(o, "terminal_tilt_max_deg", self.terminal_tilt_max_deg) < 90.0:
@@ -217,6 +224,10 @@ class ControllerParams:
         for name in ("terminal_gate_altitude_m", "terminal_descent_speed_m_per_s"):
             if g is not None and hasattr(g, name):
                 kw[name] = getattr(g, name)
+        req = getattr(scene, "requirements", None)
+        if req is not None and hasattr(req, "touchdown_horizontal_speed_max_m_per_s"):
+            # Half the touchdown limit: room for the navigation velocity error and transients.
+            kw["terminal_horizontal_speed_max_m_per_s"] = 0.5 * req.touchdown_horizontal_speed_max_m_per_s
         lander = getattr(scene, "lander", None)
         if lander is not None and hasattr(lander, "pointing_max_deg"):
             kw["pointing_cone_deg"] = lander.pointing_max_deg
@@ -326,10 +337,14 @@ def control_command(t_s: float, position_m, velocity_m_per_s, mass_kg: float, re
     if altitude <= params.cutoff_altitude_m and params.cutoff_altitude_m > 0.0:
         return ControlCommand(np.zeros(3), False, "cutoff")
     p_ref, v_ref, a_ref, _ = reference.sample(t_s)
-    a_des = a_ref + feedback_acceleration_m_per_s2(p_ref - r, v_ref - v, params)
     phase = "track"
+    feedback = params
     if terminal or altitude < params.terminal_gate_altitude_m or t_s >= reference.end_t_s:
         phase = "terminal"
+        feedback = dataclasses.replace(params, feedback_speed_max_m_per_s=min(
+            params.feedback_speed_max_m_per_s, params.terminal_horizontal_speed_max_m_per_s))
+    a_des = a_ref + feedback_acceleration_m_per_s2(p_ref - r, v_ref - v, feedback)
+    if phase == "terminal":
         # Horizontal: keep tracking the plan, which ends at rest over the target
         # and then holds there. Vertical: a constant, slow descent.
         a_des[2] = params.terminal_velocity_gain_per_s * (-params.terminal_descent_speed_m_per_s - v[2])

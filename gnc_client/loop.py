@@ -291,9 +291,11 @@ class LandingSimulation:
             gravity_m_per_s2=tuple(g), wet_mass_kg=max(st.mass_estimate_kg, self.vehicle.dry_mass_kg + 1e-3),
             dry_mass_kg=self.vehicle.dry_mass_kg,
             alpha_s_per_m=1.0 / (self.vehicle.isp_s * 9.80665),
-            # Plan 10 % inside the engine's range on both ends: min-fuel plans ride the
-            # bounds, and the feedback needs room on either side to correct.
-            thrust_min_N=self.vehicle.thrust_min_N * 1.1, thrust_max_N=self.vehicle.thrust_max_N * 0.9,
+            # Plan inside the engine's range on both ends: min-fuel plans ride the
+            # bounds (a coast, then a brake at full thrust just in time), and the
+            # feedback needs room on either side to correct.
+            thrust_min_N=self.vehicle.thrust_min_N * 1.1,
+            thrust_max_N=self.vehicle.thrust_max_N * G.plan_thrust_max_fraction,
             position_m=tuple(rel), velocity_m_per_s=tuple(est.velocity_m_per_s), cant_deg=self.vehicle.cant_deg,
             glide_slope_deg=G.glide_slope_deg if G.glide_slope_deg > 0 else None,
             pointing_max_deg=min(s.lander.pointing_max_deg, 89.0), speed_max_m_per_s=G.speed_max_m_per_s,

@@ -328,6 +328,9 @@ class Guidance:
     replan_period_s: float = spec(10.0, lo=0.1, hi=1e4)
     terminal_gate_altitude_m: float = spec(15.0, lo=0.0, hi=1000.0, doc="below: vertical descent (TG)")
     terminal_descent_speed_m_per_s: float = spec(0.8, lo=0.01, hi=10.0)
+    plan_thrust_max_fraction: float = spec(0.9, lo=0.3, hi=1.0,
+                                           doc="plans use this share of thrust_max_N: the rest is the "
+                                               "controller's margin against a late, bang-bang brake")
 
 
 @dataclass(frozen=True)

@@ -254,3 +254,50 @@ def test_parameters_from_the_default_scene():
     imu = ImuParams.from_scene(scene.sensors.imu)
     assert imu.gyro_noise_density_rad_per_s_per_sqrt_hz == scene.sensors.imu.gyro_noise_density_rad_per_s_per_sqrt_hz
     assert ReplanPolicy(scene.guidance.replan_period_s, cp.terminal_gate_altitude_m).period_s > 0
+
+
+def _fly_with_a_jump_at_the_gate(params, jump_m=(8.0, 0.0, 0.0)):
+    """Descend to the gate, then the estimate jumps ``jump_m`` (a map fix); returns
+    the truth at touchdown and the horizontal speeds flown in the terminal phase."""
+    target = np.zeros(3)
+    ref = straight_line_reference([0.0, 0.0, 100.0], [0.0, 0.0, 15.0], tf_s=60.0, v0_m_per_s=2.0, n=120)
+    flat = GravityModel.flat(G_ENC)
+    ctl = Controller(params, VEHICLE, flat, ref, target)
+    p0, v0, m0 = ref.position_m[0], ref.velocity_m_per_s[0], float(ref.mass_kg[0])
+    c0 = control_command(0.0, p0, v0, m0, ref, params, VEHICLE, flat, target)
+    q0 = attitude_from_axis_and_heading(c0.thrust_scene_N, VEHICLE.heading_scene)
+    s = TruthState(0.0, p0, v0, q0, np.zeros(3), m0, float(np.linalg.norm(c0.thrust_scene_N)))
+    dyn = TruthDynamics(DynamicsParams(VEHICLE, flat), s)
+    h_speeds = []
+    while s.position_m[2] > 0.0 and s.t_s < 200.0:
+        seen_m = s.position_m + (np.asarray(jump_m) if ctl.phase == "terminal" else 0.0)
+        axis = quat_rotate(s.attitude_wxyz, VEHICLE.thrust_axis_body)
+        c = ctl.command(s.t_s, seen_m, s.velocity_m_per_s, s.mass_kg, axis)
+        if c.phase == "terminal":
+            h_speeds.append(float(np.hypot(*s.velocity_m_per_s[:2])))
+        s = dyn.step(c, 0.05)
+    return s, h_speeds
+
+
+def test_a_late_navigation_jump_does_not_make_the_lander_touch_down_sliding():
+    # The controller now believes the target is 8 m away. Its terminal position
+    # loop is capped at terminal_horizontal_speed_max_m_per_s, so the lander
+    # walks there slowly and touches down under the 0.5 m/s requirement.
+    params = ControllerParams()
+    s, h_speeds = _fly_with_a_jump_at_the_gate(params)
+    assert s.position_m[2] <= 0.0
+    assert max(h_speeds) < params.terminal_horizontal_speed_max_m_per_s + 0.05
+    assert np.hypot(*s.velocity_m_per_s[:2]) < 0.5
+    assert s.position_m[0] < -2.0  # it did move toward where it believes the target is
+    # With the track phase's 2 m/s limit the same jump flies faster than the cap.
+    _, loose_speeds = _fly_with_a_jump_at_the_gate(
+        dataclasses.replace(params, terminal_horizontal_speed_max_m_per_s=2.0))
+    assert max(loose_speeds) > params.terminal_horizontal_speed_max_m_per_s + 0.05
+
+
+def test_terminal_speed_limit_comes_from_the_scene_requirement():
+    from scenes.schema import load_scene
+    scene = load_scene(REPO / "scenes/baghdad_sulcus.toml")
+    cp = ControllerParams.from_scene(scene)
+    assert cp.terminal_horizontal_speed_max_m_per_s == pytest.approx(
+        0.5 * scene.requirements.touchdown_horizontal_speed_max_m_per_s)

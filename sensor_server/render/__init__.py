@@ -2,7 +2,7 @@
 
 Backends for the sensor daemon (sensor_server.backends.SensorBackend):
 
-    CameraBackend(scene, terrain, *, detail=True, lod_pixels=2.83, tile_cells=64)
+    CameraBackend(scene, terrain, *, detail=True, lod_pixels=4.0, tile_cells=64)
     ThermalBackend(scene, terrain, *, output="radiance", supersample=4, ...)
 
 Both build their GL context lazily in the first capture() (the daemon's

@@ -45,8 +45,16 @@ from .noise import AUTO_EXPOSURE_TARGET_FRACTION, DetectorModel, auto_exposure_s
 from .raycast import HeightSampler, intersect_heightfield
 from .terrain_gpu import DEFAULT_TILE_CELLS, TerrainGPU, frustum_planes
 
-DEFAULT_LOD_PIXELS = 2.83  # triangle legs 1.4-2.8 output pixels: a triangle covers 1-4 px^2 (~2 on average)
-SHADOW_LOD_FACTOR = 2.0    # shadow casters one stride coarser than the receivers: the depth bias covers the gap
+# Triangle legs 2-4 output pixels (a triangle covers 2-8 px^2). llvmpipe pays per triangle on
+# one thread for set-up; at 2.83 px (1-4 px^2) a 1024^2 frame drew twice the triangles for no
+# gain in ORB matches (bench_render.py, test_render_orb.py).
+DEFAULT_LOD_PIXELS = 4.0
+# Shadow casters two strides coarser than the receivers; the slope-scaled depth bias covers the
+# gap. With one stride the shadow pass drew ~1M triangles at 100 m, more than the camera pass.
+SHADOW_LOD_FACTOR = 4.0
+# Shadow texels of 1.5 output pixels where the nearest quarter of the footprint lies: the PCF
+# filter spans 3 x 3 texels, so finer texels only sharpen a penumbra the noise hides anyway.
+SHADOW_TEXEL_PIXELS = 1.5
 
 
 # ---------------------------------------------------------------------------
@@ -429,10 +437,9 @@ class CameraRenderer:
             if len(fp) == 0:
                 use_shadow = False
             else:
-                # One texel per output pixel where the nearest quarter of the footprint lies.
                 d25 = float(np.percentile(np.linalg.norm(fp - view.eye_m, axis=1), 25))
                 box = fit_light_box(np.array(self.shading.to_sun), fp, view.eye_m, self.gpu.bounds_box_m,
-                                    self.shadow_map_px, texel_target_m=d25 * rad_per_px)
+                                    self.shadow_map_px, texel_target_m=SHADOW_TEXEL_PIXELS * d25 * rad_per_px)
                 sel_sh = self.gpu.select(box.planes_world, view.eye_m, rad_per_px,
                                          self.lod_pixels * SHADOW_LOD_FACTOR)
                 self.shadow_fbo.use()

@@ -39,7 +39,9 @@ several metres late in the descent must not make the lander touch down
 sliding sideways: the scene's touchdown limit is 0.5 m/s and the default
 terminal limit is half of it), and its demand is
 limited to ``terminal_tilt_max_deg`` from the vertical, keeping the
-vertical part whole. (In a weak field such as Enceladus' 0.11 m/s^2 a
+vertical part whole. A lander still sliding faster than that limit descends
+more slowly, down to a hover at twice the limit, until the slide is killed
+(:func:`terminal_descent_fraction`). (In a weak field such as Enceladus' 0.11 m/s^2 a
 horizontal correction of a few cm/s^2 is already a large tilt, and a
 rate-limited attitude loop chasing it goes unstable.) Below
 ``cutoff_altitude_m`` (default 0: powered all the way down) the engine is
@@ -70,6 +72,7 @@ __all__ = [
     "feedback_acceleration_m_per_s2",
     "limit_tilt_N",
     "replan_due",
+    "terminal_descent_fraction",
     "terminal_gate_point_m",
 ]
 
@@ -319,6 +322,20 @@ def limit_tilt_N(thrust_scene_N, tilt_max_deg: float, vertical_floor_N: float = 
     return T
 
 
+def terminal_descent_fraction(velocity_m_per_s, params: ControllerParams) -> float:
+    """Share of the terminal descent speed to fly: 1 while the horizontal speed is at most
+    ``terminal_horizontal_speed_max_m_per_s``, falling linearly to 0 (hover) at twice that.
+
+    A lander that reaches the gate still sliding (a late re-plan, a retarget low down) hovers
+    and kills the slide before it goes down: its tilt-limited horizontal authority is a few
+    cm/s^2, too little to stop 1 m/s in the 20 s a 0.8 m/s descent from 15 m takes, and
+    hovering costs ~0.05 kg/s on Enceladus.
+    """
+    v = np.asarray(velocity_m_per_s, dtype=float)
+    lo = params.terminal_horizontal_speed_max_m_per_s
+    return float(np.clip((2.0 * lo - math.hypot(v[0], v[1])) / lo, 0.0, 1.0))
+
+
 def control_command(t_s: float, position_m, velocity_m_per_s, mass_kg: float, reference: ReferenceTrajectory,
                     params: ControllerParams, vehicle: VehicleParams, gravity: GravityModel,
                     target_m=None, terminal: bool = False, thrust_axis_scene=None) -> ControlCommand:
@@ -347,7 +364,8 @@ def control_command(t_s: float, position_m, velocity_m_per_s, mass_kg: float, re
     if phase == "terminal":
         # Horizontal: keep tracking the plan, which ends at rest over the target
         # and then holds there. Vertical: a constant, slow descent.
-        a_des[2] = params.terminal_velocity_gain_per_s * (-params.terminal_descent_speed_m_per_s - v[2])
+        a_des[2] = params.terminal_velocity_gain_per_s * (
+            -params.terminal_descent_speed_m_per_s * terminal_descent_fraction(v, params) - v[2])
     thrust = float(mass_kg) * (a_des - non_thrust_acceleration_m_per_s2(r, v, gravity))
     if phase == "terminal":
         floor = vehicle.thrust_min_N * math.cos(math.radians(params.terminal_tilt_max_deg))

@@ -18,6 +18,7 @@ from gnc_client.control import (
     limit_thrust_N,
     limit_tilt_N,
     replan_due,
+    terminal_descent_fraction,
     terminal_gate_point_m,
 )
 from gnc_client.dynamics import DynamicsParams, GravityModel, TruthDynamics, TruthState, VehicleParams
@@ -301,3 +302,36 @@ def test_terminal_speed_limit_comes_from_the_scene_requirement():
     cp = ControllerParams.from_scene(scene)
     assert cp.terminal_horizontal_speed_max_m_per_s == pytest.approx(
         0.5 * scene.requirements.touchdown_horizontal_speed_max_m_per_s)
+
+
+def test_terminal_descent_fraction_hovers_a_sliding_lander():
+    p = ControllerParams()
+    lim = p.terminal_horizontal_speed_max_m_per_s
+    assert terminal_descent_fraction([lim, 0.0, -1.0], p) == 1.0
+    assert terminal_descent_fraction([0.0, 1.5 * lim, 0.0], p) == pytest.approx(0.5)
+    assert terminal_descent_fraction([2.0 * lim, 0.0, 0.0], p) == 0.0
+    assert terminal_descent_fraction([3.0, 4.0, 0.0], p) == 0.0
+
+
+def test_reaching_the_gate_sliding_at_2_m_per_s_still_touches_down_slowly():
+    # A late re-plan left the lander at the gate sliding (1.1 m/s on the default scene, campaign
+    # run 1). It hovers until the slide is under the limit, then descends. The default scene's
+    # lander: its minimum thrust (110 N) is under its weight (150 N), so a descent at full speed
+    # sits on the thrust floor, where the tilt limit leaves ~0.03 m/s^2 sideways.
+    veh = dataclasses.replace(VEHICLE, dry_mass_kg=1100.0, wet_mass_kg=1350.0, thrust_min_N=110.0,
+                              thrust_max_N=1200.0, misalignment_deg=0.0)
+    target = np.zeros(3)
+    ref = straight_line_reference([0.0, 0.0, 15.5], [0.0, 0.0, 15.0], tf_s=2.0, v0_m_per_s=0.5, n=8,
+                                  mass_kg=1300.0)
+    flat = GravityModel.flat(G_ENC)
+    params = ControllerParams()
+    s, log = fly(ref, flat, flat, target, start_dv=(0.0, -2.0, 0.0), params=params, use_axis=True, t_max=300.0,
+                vehicle=veh)
+    assert s.position_m[2] <= 0.0
+    assert np.hypot(*s.velocity_m_per_s[:2]) < 0.5
+    assert abs(s.velocity_m_per_s[2]) < 1.0
+    # without the hover (a limit so loose the fraction stays 1) it touches down sliding
+    loose = dataclasses.replace(params, terminal_horizontal_speed_max_m_per_s=5.0)
+    s2, _ = fly(ref, flat, flat, target, start_dv=(0.0, -2.0, 0.0), params=loose, use_axis=True, t_max=300.0,
+                vehicle=veh)
+    assert np.hypot(*s2.velocity_m_per_s[:2]) > 0.5

@@ -291,9 +291,16 @@ class SensorClient(_Client):
         if sensor not in ("camera", "thermal", "lidar"):
             raise ValueError(f"{self.where} serves {sensor!r}, not a capture sensor; use TruthClient")
 
-    def capture(self, id: int, t_s: float, position_m: Any, attitude_wxyz: Any) -> Frame:
-        """Pose of the sensor in the scene frame (attitude: sensor -> scene, OpenCV optical frame)."""
-        reply = self.request(Capture(id=id, t_s=t_s, position_m=position_m, attitude_wxyz=attitude_wxyz))
+    def capture(self, id: int, t_s: float, position_m: Any, attitude_wxyz: Any, velocity_m_per_s: Any = None,
+                angular_rate_rad_per_s: Any = None) -> Frame:
+        """Pose of the sensor in the scene frame (attitude: sensor -> scene, OpenCV optical frame).
+
+        Optional motion over the frame (a scanning Lidar fires each beam from the pose of its
+        own time): the sensor's scene-frame velocity and its angular rate in the sensor frame.
+        """
+        reply = self.request(Capture(id=id, t_s=t_s, position_m=position_m, attitude_wxyz=attitude_wxyz,
+                                     velocity_m_per_s=velocity_m_per_s,
+                                     angular_rate_rad_per_s=angular_rate_rad_per_s))
         if not isinstance(reply, FrameMessage):
             self.close()
             raise ProtocolError(E.BAD_STATE, f"{self.where} answered capture with {reply.op}")

@@ -88,6 +88,7 @@ __all__ = [
     "VehicleParams",
     "T_scene_body",
     "T_scene_sensor",
+    "sensor_motion",
     "attitude_rate_step_rad_per_s",
     "engine_target_N",
     "gravitational_acceleration_m_per_s2",
@@ -387,6 +388,16 @@ def T_scene_body(state: TruthState) -> np.ndarray:
 def T_scene_sensor(state: TruthState, T_body_sensor) -> np.ndarray:
     """Pose of a sensor mounted at ``T_body_sensor`` on the true lander."""
     return T_scene_body(state) @ np.asarray(T_body_sensor, dtype=float)
+
+
+def sensor_motion(state: TruthState, T_body_sensor) -> dict[str, np.ndarray]:
+    """A mounted sensor's scene-frame velocity (v + R (w x r_mount)) and its angular rate in
+    the sensor frame (R_body_sensor^T w), as a capture request carries them."""
+    T_bs = np.asarray(T_body_sensor, dtype=float)
+    w_body = np.asarray(state.angular_velocity_rad_per_s, dtype=float)
+    R_sb = T_scene_body(state)[:3, :3]
+    v = np.asarray(state.velocity_m_per_s, dtype=float) + R_sb @ np.cross(w_body, T_bs[:3, 3])
+    return {"velocity_m_per_s": v, "angular_rate_rad_per_s": T_bs[:3, :3].T @ w_body}
 
 
 # ---------------------------------------------------------------------------

@@ -46,6 +46,7 @@ from .client import RemoteError, SensorClient, TruthClient
 from .control import Controller, ControllerParams, ReferenceTrajectory, terminal_gate_point_m
 from .dynamics import DynamicsParams, GravityModel, ThrustCommand, TruthDynamics, TruthState, VehicleParams
 from .dynamics import T_scene_sensor as truth_T_scene_sensor
+from .dynamics import sensor_motion as truth_sensor_motion
 from .embedded_server import EmbeddedServer, ServerAddress
 from .guidance import GfoldPlanner, GfoldProblem
 from .imu import Imu, ImuParams
@@ -91,9 +92,15 @@ class SensorLink:
             raise
         self.models = {name: c.model for name, c in self.clients.items()}
 
-    def capture(self, sensor: str, request_id: int, t_s: float, T_scene_sensor: np.ndarray):
+    def capture(self, sensor: str, request_id: int, t_s: float, T_scene_sensor: np.ndarray,
+                velocity_m_per_s=None, angular_rate_rad_per_s=None):
         position_m, q = transform_to_pose(T_scene_sensor)
-        return self.clients[sensor].capture(request_id, float(t_s), position_m.tolist(), q.tolist())
+        motion = {}
+        if velocity_m_per_s is not None:
+            motion["velocity_m_per_s"] = np.asarray(velocity_m_per_s, dtype=float).tolist()
+        if angular_rate_rad_per_s is not None:
+            motion["angular_rate_rad_per_s"] = np.asarray(angular_rate_rad_per_s, dtype=float).tolist()
+        return self.clients[sensor].capture(request_id, float(t_s), position_m.tolist(), q.tolist(), **motion)
 
     def close(self) -> None:
         for c in list(self.clients.values()) + [getattr(self, "truth", None)]:
@@ -333,8 +340,11 @@ class LandingSimulation:
             T = truth_T_scene_sensor(st.truth, self.mounts.T_body_sensor[name])
             st.request_id += 1
             try:
+                motion = {}
+                if name == "lidar" and sensor.mode == "scan":
+                    motion = truth_sensor_motion(st.truth, self.mounts.T_body_sensor[name])
                 with _Timer(st, f"sensor.{name}"):
-                    frame = self.link.capture(name, st.request_id, st.t_s, T)
+                    frame = self.link.capture(name, st.request_id, st.t_s, T, **motion)
             except RemoteError as exc:
                 self.event("dropout", sensor=name, reason=f"server error {exc.code}: {exc.message}")
                 self.nav.frame(name, st.t_s, None)

@@ -240,12 +240,19 @@ class Capture(Message):
     t_s: float
     position_m: tuple[float, float, float]
     attitude_wxyz: tuple[float, float, float, float]
+    # Optional motion of the sensor over the frame (SPEC 5.3): a scanning Lidar fires each beam
+    # from the pose of its own time. Scene-frame velocity; angular rate in the sensor frame.
+    velocity_m_per_s: tuple[float, float, float] | None = None
+    angular_rate_rad_per_s: tuple[float, float, float] | None = None
 
     def __post_init__(self):
         _set(self, "id", check_int(self.op, "id", self.id))
         _set(self, "t_s", check_float(self.op, "t_s", self.t_s))
         _set(self, "position_m", check_vec(self.op, "position_m", self.position_m, 3))
         _set(self, "attitude_wxyz", check_quaternion(self.op, "attitude_wxyz", self.attitude_wxyz))
+        for name in ("velocity_m_per_s", "angular_rate_rad_per_s"):
+            if getattr(self, name) is not None:
+                _set(self, name, check_vec(self.op, name, getattr(self, name), 3))
 
 
 @dataclass(frozen=True)

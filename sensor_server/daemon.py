@@ -195,8 +195,14 @@ class _Service:
         b = self.backend
         rid = msg.id
         if isinstance(msg, Capture):
+            motion = {name: np.array(v, dtype=np.float64) for name in ("velocity_m_per_s", "angular_rate_rad_per_s")
+                      if (v := getattr(msg, name)) is not None}
+            # Only a backend that models motion over its frame takes the fields (the scanning
+            # Lidar); camera frames are instantaneous and ignore them (SPEC 5.3).
+            if not getattr(b, "models_motion", False):
+                motion = {}
             raw = b.capture(msg.t_s, np.array(msg.position_m, dtype=np.float64),
-                            np.array(msg.attitude_wxyz, dtype=np.float64), rid)
+                            np.array(msg.attitude_wxyz, dtype=np.float64), rid, **motion)
             stage = "frame"
             try:
                 fields = _frame_fields(self.sensor, raw)

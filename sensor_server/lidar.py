@@ -35,9 +35,15 @@ Beams (the model() reply says the same, for clients that rebuild directions)
         left to right when j is even, right to left when odd; the beam fired
         k-th is fired at t_s + k * scan_period_s / (W * H), and the frame
         carries those offsets as "time_offset_s" (H x W float32, s after t_s).
-        Motion during the scan is NOT modelled: every beam uses the pose of
-        the request. A client that wants motion distortion sends one capture
-        per line (or per group of beams) with the pose of that time.
+        Motion during the scan: a capture may carry the sensor's scene-frame
+        "velocity_m_per_s" v and its sensor-frame "angular_rate_rad_per_s" w
+        (both optional, zero when left out). Beam k is then fired from the
+        pose of its own time t_k = time_offset_s[k]: position p + v t_k and
+        attitude R exp([w]x t_k) (constant rates over the scan, R the
+        request's sensor-to-scene rotation), and its point is reported in
+        the sensor frame of that time, as a real scanner reports it: a client
+        de-skews with time_offset_s and its own motion estimate. Flash frames
+        are instantaneous and ignore both fields.
     Divergence: each beam is `subrays` rays in the beam's cone of full angle
         beam_divergence_rad: with 1 sub-ray the axis alone; with S >= 2 rays
         on a ring at the cone's half angle / sqrt(2) (the rms radius of a
@@ -160,7 +166,9 @@ class LidarModel:
                             "ring at beam_divergence_rad / (2 sqrt 2) from the axis, azimuths 2 pi k / subrays "
                             "from x' = normalize(y_sensor x d)"),
             noise_seed="subsystem_rng(scene seed, 'lidar', request id): H*W normals, then H*W uniforms",
-            motion_during_scan="not modelled: all beams use the request's pose",
+            motion_during_scan=("flash: instantaneous; scan: beam k fired from p + v t_k, R exp([w]x t_k) with the "
+                                "capture's velocity_m_per_s (scene) and angular_rate_rad_per_s (sensor frame), "
+                                "points in the sensor frame of t_k"),
         )
         if self.mode == "flash":
             d.update(
@@ -237,6 +245,18 @@ def subray_directions(axes: np.ndarray, subrays: int, divergence_rad: float) -> 
     phi = 2.0 * math.pi * np.arange(subrays) / subrays
     off = radius * (np.cos(phi)[None, :, None] * x_ax[:, None, :] + np.sin(phi)[None, :, None] * y_ax[:, None, :])
     return _normalize(axes[:, None, :] + off)
+
+
+def rotate_by_rotvec(vectors: np.ndarray, rotvec: np.ndarray) -> np.ndarray:
+    """Rotate each row of ``vectors`` (N, 3) by the rotation vector in the same row of ``rotvec``
+    (N, 3; axis times angle in rad), Rodrigues' formula: exp([rotvec]x) @ vector."""
+    v = np.asarray(vectors, dtype=np.float64)
+    r = np.asarray(rotvec, dtype=np.float64)
+    theta = np.linalg.norm(r, axis=1, keepdims=True)
+    small = theta < 1e-12
+    k = np.where(small, 0.0, r / np.where(small, 1.0, theta))
+    c, s = np.cos(theta), np.sin(theta)
+    return v * c + np.cross(k, v) * s + k * np.sum(k * v, axis=1, keepdims=True) * (1.0 - c)
 
 
 def combine_returns(t_sub_m: np.ndarray, return_mode: str) -> np.ndarray:
@@ -338,6 +358,7 @@ class LidarBackend:
     """The Lidar socket's backend (sensor_server.backends.SensorBackend)."""
 
     sensor = "lidar"
+    models_motion = True    # the daemon passes a capture's velocity and angular rate (scan mode)
 
     def __init__(self, scene, terrain, *, model: LidarModel | None = None, caster: TerrainRayCaster | None = None,
                  strides: tuple[int, ...] | None = None):
@@ -360,20 +381,40 @@ class LidarBackend:
         """(H*W*S, 3) unit sub-ray directions in the scene frame for this attitude (beam-major order)."""
         return self._sub @ quat_to_matrix(np.asarray(attitude_wxyz, dtype=np.float64)).T
 
-    def ranges(self, position_m: np.ndarray, attitude_wxyz: np.ndarray, request_id: int) -> np.ndarray:
+    def ranges(self, position_m: np.ndarray, attitude_wxyz: np.ndarray, request_id: int,
+               velocity_m_per_s=None, angular_rate_rad_per_s=None) -> np.ndarray:
         """(H, W) float64 measured ranges, NaN where no return (the raw, in-process call)."""
         m = self.lidar
         check_pose_above_terrain(self.terrain, position_m, "lidar")
-        dirs_scene = self.subray_directions_scene(attitude_wxyz)
-        t_sub = self.caster.cast(np.asarray(position_m, dtype=np.float64)[None, :], dirs_scene)
+        origins, dirs_scene = self.rays_scene(position_m, attitude_wxyz, velocity_m_per_s, angular_rate_rad_per_s)
+        t_sub = self.caster.cast(origins, dirs_scene)
         # The unit direction is in float32 on the ray: renormalising is not needed at 1e-7.
         r_true = combine_returns(t_sub.reshape(m.beams, m.subrays), m.return_mode)
         rng = subsystem_rng(self.seed, "lidar", int(request_id))
         return apply_noise(r_true, m, rng).reshape(m.height, m.width)
 
-    def capture(self, t_s: float, position_m, attitude_wxyz, request_id: int) -> dict[str, Any]:
+    def rays_scene(self, position_m, attitude_wxyz, velocity_m_per_s=None, angular_rate_rad_per_s=None):
+        """Sub-ray origins ((1, 3), or (H*W*S, 3) for a moving scan) and unit directions (H*W*S, 3), scene frame."""
+        p = np.asarray(position_m, dtype=np.float64)
+        moving = self.lidar.mode == "scan" and (
+            (velocity_m_per_s is not None and np.any(np.asarray(velocity_m_per_s) != 0.0))
+            or (angular_rate_rad_per_s is not None and np.any(np.asarray(angular_rate_rad_per_s) != 0.0)))
+        if not moving:
+            return p[None, :], self.subray_directions_scene(attitude_wxyz)
+        S = self.lidar.subrays
+        t_k = np.repeat(self._t_off.reshape(-1).astype(np.float64), S)             # (H*W*S,)
+        v = np.zeros(3) if velocity_m_per_s is None else np.asarray(velocity_m_per_s, dtype=np.float64)
+        w = np.zeros(3) if angular_rate_rad_per_s is None else np.asarray(angular_rate_rad_per_s, dtype=np.float64)
+        origins = p[None, :] + t_k[:, None] * v[None, :]
+        # R_k = R exp([w]x t_k): rotate each sub-ray in the sensor frame first (Rodrigues), then to the scene.
+        rotvec = t_k[:, None] * w[None, :]
+        d = rotate_by_rotvec(self._sub, rotvec)
+        return origins, d @ quat_to_matrix(np.asarray(attitude_wxyz, dtype=np.float64)).T
+
+    def capture(self, t_s: float, position_m, attitude_wxyz, request_id: int, velocity_m_per_s=None,
+                angular_rate_rad_per_s=None) -> dict[str, Any]:
         r = self.ranges(np.asarray(position_m, dtype=np.float64), np.asarray(attitude_wxyz, dtype=np.float64),
-                        request_id)
+                        request_id, velocity_m_per_s, angular_rate_rad_per_s)
         flat = r.reshape(-1)
         valid = np.isfinite(flat)
         points = (self._axes[valid] * flat[valid, None]).astype(np.float32)

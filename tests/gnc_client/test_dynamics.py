@@ -298,3 +298,25 @@ def test_bad_parameters_are_rejected_with_names():
     with pytest.raises(ValueError, match="dt_s"):
         rk4_step(TruthState.upright(0, np.zeros(3), np.zeros(3), 900.0), np.zeros(3), 0.0,
                  DynamicsParams(_vehicle(), GravityModel.free_space()))
+
+
+def test_sensor_motion_matches_a_numerical_derivative_of_the_sensor_pose():
+    from scipy.spatial.transform import Rotation
+
+    from gnc_client.dynamics import T_scene_sensor, TruthState, sensor_motion
+    from scenes.frames import T_body_sensor, matrix_to_quat
+
+    R0 = Rotation.from_rotvec([0.2, -0.1, 0.4]).as_matrix()
+    w_body = np.array([0.05, -0.2, 0.1])
+    v = np.array([3.0, -1.0, -8.0])
+    T_bs = T_body_sensor([0.5, -0.2, -0.5], 20.0, 0.0)
+    st = TruthState(0.0, np.array([1.0, 2.0, 300.0]), v, matrix_to_quat(R0), w_body, 1000.0, 0.0)
+    dt = 1e-6
+    R1 = R0 @ Rotation.from_rotvec(w_body * dt).as_matrix()     # body rate, body axes
+    st1 = TruthState(dt, st.position_m + v * dt, v, matrix_to_quat(R1), w_body, 1000.0, 0.0)
+    T0, T1 = T_scene_sensor(st, T_bs), T_scene_sensor(st1, T_bs)
+    m = sensor_motion(st, T_bs)
+    np.testing.assert_allclose(m["velocity_m_per_s"], (T1[:3, 3] - T0[:3, 3]) / dt, atol=1e-5)
+    # sensor-frame rate: R_s0^T R_s1 = exp([w_s] dt)
+    w_num = Rotation.from_matrix(T0[:3, :3].T @ T1[:3, :3]).as_rotvec() / dt
+    np.testing.assert_allclose(m["angular_rate_rad_per_s"], w_num, atol=1e-6)

@@ -131,6 +131,9 @@ def test_client_vanishing_mid_frame_is_logged(server, healthy):
     ("attitude_wxyz", [1.0, 0.0, 0.0], "must be an array of 4"),
     ("attitude_wxyz", [float("nan"), 0.0, 0.0, 1.0], "must be finite"),
     ("attitude_wxyz", None, "must be an array of 4"),
+    ("velocity_m_per_s", [0.0, 0.0], "capture.velocity_m_per_s: must be an array of 3"),
+    ("velocity_m_per_s", [0.0, float("nan"), 0.0], "capture.velocity_m_per_s[1]: must be finite"),
+    ("angular_rate_rad_per_s", "fast", "capture.angular_rate_rad_per_s: must be an array of 3"),
 ])
 def test_bad_fields_keep_the_connection(server, healthy, field, value, words):
     r = Raw(server.ports["camera"])

@@ -17,6 +17,7 @@ from protocol.errors import POSE_INVALID, RequestError
 from scenes.frames import axis_angle_to_quat, quat_multiply, quat_to_matrix
 from scenes.schema import load_scene
 from sensor_server.lidar import (
+    rotate_by_rotvec,
     LidarBackend,
     LidarModel,
     TerrainRayCaster,
@@ -228,6 +229,57 @@ def test_scan_mode_returns_the_raster_pattern_and_times():
     p = to_scene(frame["points_m"], pos, nadir_quat())
     np.testing.assert_allclose(p[:, 2], A * p[:, 0] + B * p[:, 1] + C, atol=2e-3)
     assert frame["count"] == 96 and lidar.model()["beam_dt_s"] == pytest.approx(dt)
+
+
+def _skew_points_on_the_plane(lidar, frame, pos, q, v, w):
+    """Scene points of a scan, each placed with the pose of its own firing time."""
+    t = frame["time_offset_s"].reshape(-1).astype(float)
+    ok = np.isfinite(frame["ranges_m"].reshape(-1))
+    R = quat_to_matrix(q)
+    x = rotate_by_rotvec(np.asarray(frame["points_m"], float), t[ok, None] * np.asarray(w)[None, :])
+    return x @ R.T + pos + t[ok, None] * np.asarray(v)[None, :]
+
+
+def test_a_moving_scan_fires_each_beam_from_the_pose_of_its_time():
+    # Descending at 20 m/s and rolling at 0.5 rad/s over a 0.5 s scan: placed with the request's
+    # pose the points miss the plane by metres; placed with each beam's own pose they lie on it.
+    lidar = make_backend(plane_terrain(), mode="scan", width=24, height=12, scan_period_s=0.5)
+    pos, q = np.array([5.0, -3.0, 90.0]), nadir_quat(0.1)
+    v, w = np.array([2.0, -1.0, -20.0]), np.array([0.5, 0.0, 0.1])
+    frame = lidar.capture(1.0, pos, q, 7, velocity_m_per_s=v, angular_rate_rad_per_s=w)
+    p = _skew_points_on_the_plane(lidar, frame, pos, q, v, w)
+    np.testing.assert_allclose(p[:, 2], A * p[:, 0] + B * p[:, 1] + C, atol=5e-3)
+    naive = to_scene(frame["points_m"], pos, q)
+    assert np.max(np.abs(naive[:, 2] - (A * naive[:, 0] + B * naive[:, 1] + C))) > 2.0
+    # Without motion the frame is the static one, bit for bit; a flash frame ignores motion.
+    static = lidar.capture(1.0, pos, q, 7)
+    zero = lidar.capture(1.0, pos, q, 7, velocity_m_per_s=np.zeros(3), angular_rate_rad_per_s=np.zeros(3))
+    assert zero["ranges_m"].tobytes() == static["ranges_m"].tobytes()
+    flash = make_backend(plane_terrain())
+    assert (flash.capture(1.0, pos, q, 7, velocity_m_per_s=v, angular_rate_rad_per_s=w)["ranges_m"].tobytes()
+            == flash.capture(1.0, pos, q, 7)["ranges_m"].tobytes())
+
+
+def test_rotate_by_rotvec_matches_scipy():
+    from scipy.spatial.transform import Rotation
+    rng = np.random.default_rng(3)
+    vec, rv = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
+    rv[0] = 0.0
+    np.testing.assert_allclose(rotate_by_rotvec(vec, rv), Rotation.from_rotvec(rv).apply(vec), atol=1e-12)
+
+
+def test_scan_motion_over_the_socket():
+    from gnc_client.client import SensorClient
+    from sensor_server.daemon import start_in_thread
+
+    lidar = make_backend(plane_terrain(), mode="scan", width=12, height=6, scan_period_s=0.4)
+    pos, q = np.array([0.0, 0.0, 70.0]), nadir_quat()
+    v, w = [0.0, 0.0, -15.0], [0.0, 0.3, 0.0]
+    with start_in_thread({"lidar": lidar}) as d, SensorClient.connect("127.0.0.1", d.ports["lidar"], "t") as c:
+        fr = c.capture(1, 2.0, pos.tolist(), q.tolist(), velocity_m_per_s=v, angular_rate_rad_per_s=w)
+        assert fr.ranges_m.tobytes() == lidar.capture(2.0, pos, q, 1, velocity_m_per_s=v,
+                                                      angular_rate_rad_per_s=w)["ranges_m"].astype("<f4").tobytes()
+        assert c.capture(3, 2.0, pos.tolist(), q.tolist()).fields["count"] == 72
 
 
 # ---------------------------------------------------------------- determinism and bad poses

@@ -7,7 +7,8 @@ ground-truth hazard mask of the same grid (from the truth socket, for scoring on
 counts as flagged when its safety is below the retarget threshold; only cells the sensors saw
 are scored, and only those within ``radius_m`` of the site chosen in that cycle (the issue's
 "truly unsafe cells within 50 m of the chosen site"). Rates are pooled over cells, and also
-reported per altitude band when the run's events give the cycle's altitude.
+reported per altitude band when the run's events give the cycle's altitude, and per sensor
+(each sensor's own safety map over the cells it saw, before fusion), by altitude band too.
 """
 from __future__ import annotations
 
@@ -22,17 +23,26 @@ import numpy as np
 from .plots import DEFAULT_SAFETY_MIN
 
 
-def cycle_scores(npz: dict, radius_m: float, safety_min: float = DEFAULT_SAFETY_MIN) -> dict | None:
-    """Counts for one cycle, or None when it has no safety or no truth."""
-    if "safety" not in npz or "truth_hazard" not in npz:
+#: which safety map and valid mask of a cycle each score reads ("fused": what the HDA decided on)
+SENSOR_MAPS = {"fused": ("safety", "safety_valid"), "lidar": ("safety_lidar", "lidar_valid"),
+               "camera": ("safety_camera", "camera_valid"), "thermal": ("safety_thermal", "thermal_valid")}
+
+
+def cycle_scores(npz: dict, radius_m: float, safety_min: float = DEFAULT_SAFETY_MIN,
+                 sensor: str = "fused") -> dict | None:
+    """Counts for one cycle, or None when it has no such safety map or no truth."""
+    if sensor not in SENSOR_MAPS:
+        raise ValueError(f"cycle_scores: sensor must be one of {sorted(SENSOR_MAPS)}, got {sensor!r}")
+    key, valid_key = SENSOR_MAPS[sensor]
+    if key not in npz or "truth_hazard" not in npz:
         return None
-    safety = np.asarray(npz["safety"], float)
+    safety = np.asarray(npz[key], float)
     truth = np.asarray(npz["truth_hazard"]).astype(bool)
     if truth.shape != safety.shape:
         return None
     valid = np.isfinite(safety)
-    if "safety_valid" in npz:
-        valid &= np.asarray(npz["safety_valid"], bool)
+    if valid_key in npz:
+        valid &= np.asarray(npz[valid_key], bool)
     ny, nx = safety.shape
     cell = float(npz["cell_m"])
     x0, y0 = (float(v) for v in np.asarray(npz["origin_m"])[:2])
@@ -71,17 +81,19 @@ def _altitudes(run_dir: Path) -> list[float]:
 
 
 def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 1e9)) -> dict:
-    rows = []
+    rows: dict[str, list[dict]] = {name: [] for name in SENSOR_MAPS}
     for run in map(Path, run_dirs):
         alts = _altitudes(run)
         for k, path in enumerate(sorted((run / "hazard").glob("hda_*.npz"))):
             with np.load(path) as f:
-                sc = cycle_scores({key: f[key] for key in f.files}, radius_m)
-            if sc is None:
-                continue
-            sc["altitude_m"] = alts[k] if k < len(alts) else math.nan
-            sc["run"] = run.name
-            rows.append(sc)
+                npz = {key: f[key] for key in f.files}
+            for name in SENSOR_MAPS:
+                sc = cycle_scores(npz, radius_m, sensor=name)
+                if sc is None:
+                    continue
+                sc["altitude_m"] = alts[k] if k < len(alts) else math.nan
+                sc["run"] = run.name
+                rows[name].append(sc)
 
     def pooled(rs):
         tp, fn = sum(r["tp"] for r in rs), sum(r["fn"] for r in rs)
@@ -90,11 +102,17 @@ def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 
                 "false_alarm_rate": fp / (fp + tn) if fp + tn else None, "unsafe_cells": tp + fn,
                 "safe_cells": fp + tn}
 
-    out = pooled(rows)
-    out["runs"] = len({r["run"] for r in rows})
-    out["cycles_with_unsafe_chosen_site"] = sum(r["chosen_unsafe"] for r in rows)
-    out["by_altitude_m"] = {f"{lo:g}-{hi:g}": pooled([r for r in rows if lo <= r["altitude_m"] < hi])
-                            for lo, hi in zip(bands_m[:-1], bands_m[1:])}
+    def by_altitude(rs):
+        return {f"{lo:g}-{hi:g}": pooled([r for r in rs if lo <= r["altitude_m"] < hi])
+                for lo, hi in zip(bands_m[:-1], bands_m[1:])}
+
+    fused = rows["fused"]
+    out = pooled(fused)
+    out["runs"] = len({r["run"] for r in fused})
+    out["cycles_with_unsafe_chosen_site"] = sum(r["chosen_unsafe"] for r in fused)
+    out["by_altitude_m"] = by_altitude(fused)
+    out["by_sensor"] = {name: {**pooled(rs), "by_altitude_m": by_altitude(rs)}
+                        for name, rs in rows.items() if name != "fused"}
     return out
 
 

@@ -1,0 +1,37 @@
+"""Offline calibration of the image-variance scale against hand-made cycles with known truth."""
+from __future__ import annotations
+
+import numpy as np
+
+from gnc_client.report.hda_calibrate import best_scale, load_cycles, main, sweep
+
+
+def cycle(path, rng):
+    # 20 x 20 cells, the left quarter truly unsafe and rough in the image (variance ~0.02);
+    # the rest smooth (variance ~0.001). A scale near 0.01 separates them.
+    truth = np.zeros((20, 20), np.uint8)
+    truth[:, :5] = 1
+    var = np.where(truth > 0, 0.02, 0.001) * rng.uniform(0.8, 1.2, (20, 20))
+    np.savez(path, camera_variance=var, camera_valid=np.ones((20, 20), bool),
+             rock_density_camera=np.zeros((20, 20)), truth_hazard=truth, cell_m=np.asarray(1.0),
+             origin_m=np.array([0.0, 0.0]), chosen_target_m=np.array([15.0, 10.0, 0.0]), t_s=np.asarray(1.0))
+
+
+def test_sweep_finds_the_scale_that_separates_rough_from_smooth(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    run = tmp_path / "run"
+    (run / "hazard").mkdir(parents=True)
+    for k in range(3):
+        cycle(run / "hazard" / f"hda_{k:03d}.npz", rng)
+    cycles = load_cycles([run], "camera")
+    assert len(cycles) == 3 and load_cycles([run], "thermal") == []
+    rows = sweep(cycles, "camera", [1e-4, 0.01, 1.0])
+    tiny, mid, huge = rows
+    assert tiny["detection_rate"] == 1.0 and tiny["false_alarm_rate"] == 1.0   # everything looks rough
+    assert huge["detection_rate"] == 0.0 and huge["false_alarm_rate"] == 0.0   # nothing does
+    assert mid["detection_rate"] == 1.0 and mid["false_alarm_rate"] == 0.0
+    assert best_scale(rows, 0.2)["scale"] == 0.01
+    assert best_scale([{"scale": 1.0, "detection_rate": 0.5, "false_alarm_rate": 0.5}], 0.2) is None
+    assert main([str(run)]) == 0 and '"best"' in capsys.readouterr().out
+    assert main([str(run), "--sensor", "thermal"]) == 2
+    assert main([str(tmp_path / "none")]) == 2

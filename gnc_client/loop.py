@@ -201,7 +201,9 @@ class LandingSimulation:
         reach = hda.ReachParams.from_lander(0.9 * L.thrust_max_N, L.wet_mass_kg, math.radians(L.pointing_max_deg),
                                             gravity_m_per_s2=g0, shrink=1.0)
         retarget = hda.RetargetParams(margin=s.hda.retarget_margin, min_clearance_m=s.hda.min_clearance_m)
-        self._hda_params = hda.HdaParams(reach=reach, retarget=retarget)
+        self._hda_params = hda.HdaParams(reach=reach, retarget=retarget,
+                                         camera_variance_max=s.hda.camera_variance_max,
+                                         thermal_variance_max=s.hda.thermal_variance_max)
         self._lidar_clouds: list[np.ndarray] = []  # recent Lidar clouds in the scene frame (nav pose)
         self._hda_scans: list[np.ndarray] = []    # gimballed HDA scans of the target area (scene frame)
         self._last_maps = None

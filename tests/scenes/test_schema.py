@@ -122,7 +122,7 @@ def test_every_key_carries_a_unit_or_is_dimensionless():
         "enabled", "auto_exposure", "quantum_efficiency", "bits", "supersample", "shadows", "emissivity",
         "mode", "subrays", "return_mode", "dropout_probability", "intervals", "discretization", "detector",
         "max_landmarks", "use_camera", "use_thermal", "use_lidar", "map_relative", "map_cells",
-        "retarget_margin", "plan_thrust_max_fraction", "fill_light_fraction", "mount", "shadow_map_px",
+        "retarget_margin", "camera_variance_max", "thermal_variance_max", "plan_thrust_max_fraction", "fill_light_fraction", "mount", "shadow_map_px",
     }
     for line in describe_keys():
         key = line.split(":")[0].split(".")[-1].replace("[]", "")
@@ -137,3 +137,10 @@ def test_cli_error_has_no_traceback(tmp_path):
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr
     assert "terrain.hurts" in proc.stderr
+
+
+def test_hda_variance_scales_default_to_the_hazard_block_defaults():
+    from gnc_client.hazard import HdaParams
+    from scenes.schema import Hda
+    assert Hda().camera_variance_max == HdaParams().camera_variance_max
+    assert Hda().thermal_variance_max == HdaParams().thermal_variance_max

@@ -7,8 +7,8 @@ PY := $(VENV)/bin/python
 SCENE ?= scenes/baghdad_sulcus.toml
 OUT ?= runs/demo
 # Debian packages: EGL + Mesa llvmpipe for off-screen GL, libusb for `import open3d`,
-# chromium for the report screenshot test.
-APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libgles2 libusb-1.0-0 chromium
+# chromium for the report screenshot test, iproute2 for the end-to-end test in two network namespaces.
+APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libgles2 libusb-1.0-0 chromium iproute2
 
 .PHONY: demo test setup apt venv bench clean
 

@@ -1,9 +1,10 @@
 """Campaign scaling: the same N landings on 1 worker and on K workers (Dask LocalCluster).
 
-    python bench/bench_campaign.py [--scene scenes/test_small.toml] [--runs 8] [--workers 2]
+    python bench/bench_campaign.py [--scene scenes/test_small.toml] [--runs 8] [--workers 2] [--embedded]
 
 All runs share one sensor server started here (as `tigerstripe campaign --server` does), so the
-figure is the GN&C side's scaling. Prints the wall time of each configuration and the speed-up
+figure is the GN&C side's scaling; with --embedded each run starts its own server child process
+instead (the campaign's default), so rendering scales with the workers too. Prints the wall time of each configuration and the speed-up
 (target: 8 runs on 2 workers at least 1.6x faster than on 1 worker).
 """
 from __future__ import annotations
@@ -31,10 +32,17 @@ def main() -> int:
     ap.add_argument("--scene", default=str(ROOT / "scenes" / "test_small.toml"))
     ap.add_argument("--runs", type=int, default=8)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--embedded", action="store_true", help="one embedded server per run, not one shared server")
     a = ap.parse_args()
-    base = free_port_block()
-    daemon = start_in_thread(build_backends(load_scene(a.scene)), base_port=base)
-    server = f"127.0.0.1:{base}"
+    if a.runs < 1 or a.workers < 2:
+        ap.error(f"--runs must be >= 1 and --workers >= 2 (got {a.runs}, {a.workers})")
+    daemon, server = None, None
+    if not a.embedded:
+        base = free_port_block()
+        daemon = start_in_thread(build_backends(load_scene(a.scene)), base_port=base)
+        server = f"127.0.0.1:{base}"
+    print(f"scene {a.scene}, {a.runs} runs, {'an embedded server per run' if a.embedded else 'one shared server'}, "
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
     try:
         times = {}
         for k in (1, a.workers):
@@ -46,7 +54,8 @@ def main() -> int:
                   f"success {stats['successes']}/{stats['runs']}")
         print(f"speed-up {a.workers} workers vs 1: {times[1] / times[a.workers]:.2f}x (target >= 1.6x)")
     finally:
-        daemon.stop()
+        if daemon is not None:
+            daemon.stop()
     return 0
 
 

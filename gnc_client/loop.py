@@ -46,6 +46,7 @@ from .client import RemoteError, SensorClient, TruthClient
 from .control import Controller, ControllerParams, ReferenceTrajectory, terminal_gate_point_m
 from .dynamics import DynamicsParams, GravityModel, ThrustCommand, TruthDynamics, TruthState, VehicleParams
 from .dynamics import T_scene_sensor as truth_T_scene_sensor
+from .dynamics import sensor_motion as truth_sensor_motion
 from .embedded_server import EmbeddedServer, ServerAddress
 from .guidance import GfoldPlanner, GfoldProblem
 from .imu import Imu, ImuParams
@@ -91,9 +92,15 @@ class SensorLink:
             raise
         self.models = {name: c.model for name, c in self.clients.items()}
 
-    def capture(self, sensor: str, request_id: int, t_s: float, T_scene_sensor: np.ndarray):
+    def capture(self, sensor: str, request_id: int, t_s: float, T_scene_sensor: np.ndarray,
+                velocity_m_per_s=None, angular_rate_rad_per_s=None):
         position_m, q = transform_to_pose(T_scene_sensor)
-        return self.clients[sensor].capture(request_id, float(t_s), position_m.tolist(), q.tolist())
+        motion = {}
+        if velocity_m_per_s is not None:
+            motion["velocity_m_per_s"] = np.asarray(velocity_m_per_s, dtype=float).tolist()
+        if angular_rate_rad_per_s is not None:
+            motion["angular_rate_rad_per_s"] = np.asarray(angular_rate_rad_per_s, dtype=float).tolist()
+        return self.clients[sensor].capture(request_id, float(t_s), position_m.tolist(), q.tolist(), **motion)
 
     def close(self) -> None:
         for c in list(self.clients.values()) + [getattr(self, "truth", None)]:
@@ -194,7 +201,9 @@ class LandingSimulation:
         reach = hda.ReachParams.from_lander(0.9 * L.thrust_max_N, L.wet_mass_kg, math.radians(L.pointing_max_deg),
                                             gravity_m_per_s2=g0, shrink=1.0)
         retarget = hda.RetargetParams(margin=s.hda.retarget_margin, min_clearance_m=s.hda.min_clearance_m)
-        self._hda_params = hda.HdaParams(reach=reach, retarget=retarget)
+        self._hda_params = hda.HdaParams(reach=reach, retarget=retarget,
+                                         camera_variance_max=s.hda.camera_variance_max,
+                                         thermal_variance_max=s.hda.thermal_variance_max)
         self._lidar_clouds: list[np.ndarray] = []  # recent Lidar clouds in the scene frame (nav pose)
         self._hda_scans: list[np.ndarray] = []    # gimballed HDA scans of the target area (scene frame)
         self._last_maps = None
@@ -333,8 +342,11 @@ class LandingSimulation:
             T = truth_T_scene_sensor(st.truth, self.mounts.T_body_sensor[name])
             st.request_id += 1
             try:
+                motion = {}
+                if name == "lidar" and sensor.mode == "scan":
+                    motion = truth_sensor_motion(st.truth, self.mounts.T_body_sensor[name])
                 with _Timer(st, f"sensor.{name}"):
-                    frame = self.link.capture(name, st.request_id, st.t_s, T)
+                    frame = self.link.capture(name, st.request_id, st.t_s, T, **motion)
             except RemoteError as exc:
                 self.event("dropout", sensor=name, reason=f"server error {exc.code}: {exc.message}")
                 self.nav.frame(name, st.t_s, None)

@@ -31,8 +31,8 @@ ended (a plan should end at rest at the gate, :func:`terminal_gate_point_m`),
 the vertical channel
 drops the plan and tracks a vertical speed of
 ``-terminal_descent_speed_m_per_s`` (gain ``terminal_velocity_gain_per_s``)
-down to touchdown; the horizontal channel keeps tracking the plan, which
-ends at rest over the target and then holds there, with its position
+down to touchdown; the horizontal channel holds over the target at rest
+(where a good plan ends anyway; a bad late plan is not followed), with its position
 loop's speed limited to ``terminal_horizontal_speed_max_m_per_s`` instead of
 ``feedback_speed_max_m_per_s`` (a navigation fix that moves the estimate by
 several metres late in the descent must not make the lander touch down
@@ -191,6 +191,7 @@ class ControllerParams:
     damping_ratio: float = 1.0
     feedback_speed_max_m_per_s: float = 2.0
     feedback_accel_max_m_per_s2: float = 0.05
+    feedback_vertical_accel_max_m_per_s2: float = 0.3
     pointing_cone_deg: float = 90.0
     terminal_gate_altitude_m: float = 15.0
     terminal_descent_speed_m_per_s: float = 0.75
@@ -202,7 +203,8 @@ class ControllerParams:
     def __post_init__(self) -> None:
         o = "ControllerParams"
         for name in ("natural_frequency_rad_per_s", "damping_ratio", "feedback_speed_max_m_per_s",
-                     "feedback_accel_max_m_per_s2", "terminal_descent_speed_m_per_s",
+                     "feedback_accel_max_m_per_s2", "feedback_vertical_accel_max_m_per_s2",
+                     "terminal_descent_speed_m_per_s",
                      "terminal_velocity_gain_per_s", "terminal_horizontal_speed_max_m_per_s"):
             if not _finite(o, name, getattr(self, name)) > 0:
                 raise ValueError(f"{o}.{name} must be > 0, got {getattr(self, name)!r}")
@@ -282,16 +284,23 @@ def _saturate(x: np.ndarray, limit: float) -> np.ndarray:
 
 
 def feedback_acceleration_m_per_s2(position_error_m, velocity_error_m_per_s, params: ControllerParams) -> np.ndarray:
-    """PD feedback as a saturated cascade: Kd (v_err + sat(Kp/Kd p_err, v_max)), then sat(., a_max).
+    """PD feedback as a saturated cascade: Kd (v_err + sat(Kp/Kd p_err, v_max)), then the
+    horizontal part saturated at ``feedback_accel_max_m_per_s2`` and the vertical part clipped
+    at ``feedback_vertical_accel_max_m_per_s2``.
 
-    Inside both limits this is exactly Kp p_err + Kd v_err. The limits keep a
-    large error (a bad start, a navigation jump) from asking for a thrust
-    direction far from the plan's, which a rate-limited attitude cannot follow.
+    Inside the limits this is exactly Kp p_err + Kd v_err. The horizontal limit keeps a
+    large error (a bad start, a navigation jump) from asking for a thrust direction far
+    from the plan's, which a rate-limited attitude cannot follow. The vertical channel lies
+    along the thrust axis and needs no slew, so it gets a larger limit: a lander that falls
+    behind a braking plan must be able to use the engine's reserve to catch up (with the
+    horizontal limit alone it could add only 0.05 m/s^2, and a late brake then became an
+    infeasible re-plan).
     """
     kp, kd = params.position_gain_per_s2, params.velocity_gain_per_s
     v_corr = _saturate((kp / kd) * np.asarray(position_error_m, dtype=float), params.feedback_speed_max_m_per_s)
-    return _saturate(kd * (np.asarray(velocity_error_m_per_s, dtype=float) + v_corr),
-                     params.feedback_accel_max_m_per_s2)
+    a = kd * (np.asarray(velocity_error_m_per_s, dtype=float) + v_corr)
+    lim_z = params.feedback_vertical_accel_max_m_per_s2
+    return np.concatenate([_saturate(a[:2], params.feedback_accel_max_m_per_s2), np.clip(a[2:], -lim_z, lim_z)])
 
 
 def terminal_gate_point_m(target_m, params: ControllerParams) -> np.ndarray:
@@ -360,10 +369,15 @@ def control_command(t_s: float, position_m, velocity_m_per_s, mass_kg: float, re
         phase = "terminal"
         feedback = dataclasses.replace(params, feedback_speed_max_m_per_s=min(
             params.feedback_speed_max_m_per_s, params.terminal_horizontal_speed_max_m_per_s))
+        # Horizontal: hold over the target, at rest. A good plan ends there anyway; a bad one
+        # (a late re-plan that found only a long, drifting solution) must not be followed
+        # down-range at metres per second.
+        p_ref = np.array([target[0], target[1], p_ref[2]])
+        v_ref = np.array([0.0, 0.0, v_ref[2]])
+        a_ref = np.array([0.0, 0.0, a_ref[2]])
     a_des = a_ref + feedback_acceleration_m_per_s2(p_ref - r, v_ref - v, feedback)
     if phase == "terminal":
-        # Horizontal: keep tracking the plan, which ends at rest over the target
-        # and then holds there. Vertical: a constant, slow descent.
+        # Vertical: a constant, slow descent.
         a_des[2] = params.terminal_velocity_gain_per_s * (
             -params.terminal_descent_speed_m_per_s * terminal_descent_fraction(v, params) - v[2])
     thrust = float(mass_kg) * (a_des - non_thrust_acceleration_m_per_s2(r, v, gravity))

@@ -111,6 +111,12 @@ class SensorLink:
                     pass
 
 
+def plan_overran(tf_s: float, remaining_s: float) -> bool:
+    """True when a re-plan takes far longer than what was left of the plan it replaces
+    (over 3x, and over 30 s more): the sign that no short plan was feasible."""
+    return bool(tf_s > 3.0 * remaining_s and tf_s > remaining_s + 30.0)
+
+
 @dataclass
 class LoopState:
     """Everything that changes during a run (the truth, the estimate, the plan, the target)."""
@@ -316,6 +322,16 @@ class LandingSimulation:
         t0 = time.perf_counter()
         with _Timer(st, "guidance"):
             result = self.planner.solve(problem, warm=warm)
+            if (result.status in ("optimal", "min_error") and warm is not None
+                    and plan_overran(result.tf_s, warm) and G.plan_thrust_max_fraction < 1.0):
+                # The lander is behind its plan and the short plans are infeasible inside the
+                # reserve; the tf search then finds only long, drifting solutions (coarse time
+                # steps). Spend the reserve: plan with the whole engine, keep the shorter plan.
+                full = self.planner.solve(dataclasses.replace(problem, thrust_max_N=self.vehicle.thrust_max_N),
+                                          warm=warm)
+                if full.status in ("optimal", "min_error") and full.tf_s < result.tf_s:
+                    result = full
+                    reason = f"{reason}; the reserve plan overran ({warm:.0f} s left), planned with full thrust"
         elapsed = time.perf_counter() - t0
         ok = result.status in ("optimal", "min_error")
         self.event("plan", reason=reason, status=result.status, tf_s=result.tf_s, fuel_kg=result.fuel_kg,

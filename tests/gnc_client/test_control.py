@@ -184,6 +184,12 @@ def test_feedback_is_pd_inside_its_limits_and_saturates_outside():
     np.testing.assert_allclose(feedback_acceleration_m_per_s2(e, de, p), 0.09 * e + 0.6 * de, rtol=1e-14)
     big = feedback_acceleration_m_per_s2([100.0, 0.0, 0.0], [0.0, 0.0, 0.0], p)
     assert abs(np.linalg.norm(big) - p.feedback_accel_max_m_per_s2) < 1e-15
+    # Horizontally the norm saturates; along the thrust axis the (larger) vertical limit clips.
+    diag = feedback_acceleration_m_per_s2([100.0, 100.0, -100.0], [3.0, 3.0, -3.0], p)
+    assert abs(np.linalg.norm(diag[:2]) - p.feedback_accel_max_m_per_s2) < 1e-15
+    assert diag[2] == -p.feedback_vertical_accel_max_m_per_s2
+    up = feedback_acceleration_m_per_s2([0.0, 0.0, 0.2], [0.0, 0.0, 0.1], p)
+    np.testing.assert_allclose(up, [0.0, 0.0, 0.09 * 0.2 + 0.6 * 0.1], rtol=1e-14)
 
 
 def test_reference_from_guidance_attribute_names():

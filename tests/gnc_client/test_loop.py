@@ -89,3 +89,11 @@ def test_realtime_paces_the_loop_to_the_wall_clock(server):
         assert sim.summary()["deadline_misses"] == sim.state.deadline_misses
     finally:
         link.close()
+
+
+def test_plan_overran_flags_only_far_longer_plans():
+    from gnc_client.loop import plan_overran
+    assert plan_overran(399.6, 11.0)          # default scene, campaign run 3: 44 m up, behind the plan
+    assert not plan_overran(25.0, 11.0)       # a re-plan a little longer than what was left
+    assert not plan_overran(30.0, 5.0)        # under 30 s more
+    assert not plan_overran(100.0, 40.0)      # under 3x

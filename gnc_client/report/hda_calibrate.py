@@ -29,7 +29,7 @@ import numpy as np
 
 from ..hazard import HdaParams, LanderParams
 from ..hazard.fuzzy import default_rules, evaluate
-from .hda_stats import cycle_scores
+from .hda_stats import cycle_scores, runs_have_hazard_dirs
 
 #: sensor -> (variance map, valid mask, rock density map, rule base, HdaParams field)
 SENSORS = {
@@ -94,9 +94,7 @@ def main(argv=None) -> int:
     ap.add_argument("--radius-m", type=float, default=50.0)
     ap.add_argument("--false-alarm-max", type=float, default=0.2)
     a = ap.parse_args(argv)
-    missing = [r for r in a.runs if not (Path(r) / "hazard").is_dir()]
-    if missing:
-        print(f"hda_calibrate: error: no hazard/ folder in {missing}", file=sys.stderr)
+    if not runs_have_hazard_dirs("hda_calibrate", a.runs):
         return 2
     if not (a.radius_m > 0 and 0 <= a.false_alarm_max <= 1):
         print(f"hda_calibrate: error: --radius-m must be > 0 (got {a.radius_m}) and --false-alarm-max in [0, 1] "

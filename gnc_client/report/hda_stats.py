@@ -116,14 +116,20 @@ def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 
     return out
 
 
+def runs_have_hazard_dirs(tool: str, runs) -> bool:
+    """False, after one error line on stderr naming them, when some run has no hazard/ folder."""
+    missing = [r for r in runs if not (Path(r) / "hazard").is_dir()]
+    if missing:
+        print(f"{tool}: error: no hazard/ folder in {missing}", file=sys.stderr)
+    return not missing
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m gnc_client.report.hda_stats", description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", help="run directories (with hazard/ and events.jsonl)")
     ap.add_argument("--radius-m", type=float, default=50.0)
     a = ap.parse_args(argv)
-    missing = [r for r in a.runs if not (Path(r) / "hazard").is_dir()]
-    if missing:
-        print(f"hda_stats: error: no hazard/ folder in {missing}", file=sys.stderr)
+    if not runs_have_hazard_dirs("hda_stats", a.runs):
         return 2
     print(json.dumps(hda_statistics(a.runs, a.radius_m), indent=2))
     return 0

@@ -51,7 +51,6 @@ cannot flip it back.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -283,7 +282,8 @@ def _saturate(x: np.ndarray, limit: float) -> np.ndarray:
     return x * (limit / n) if n > limit else x
 
 
-def feedback_acceleration_m_per_s2(position_error_m, velocity_error_m_per_s, params: ControllerParams) -> np.ndarray:
+def feedback_acceleration_m_per_s2(position_error_m, velocity_error_m_per_s, params: ControllerParams,
+                                   speed_max_m_per_s: float | None = None) -> np.ndarray:
     """PD feedback as a saturated cascade: Kd (v_err + sat(Kp/Kd p_err, v_max)), then the
     horizontal part saturated at ``feedback_accel_max_m_per_s2`` and the vertical part clipped
     at ``feedback_vertical_accel_max_m_per_s2``.
@@ -294,10 +294,12 @@ def feedback_acceleration_m_per_s2(position_error_m, velocity_error_m_per_s, par
     along the thrust axis and needs no slew, so it gets a larger limit: a lander that falls
     behind a braking plan must be able to use the engine's reserve to catch up (with the
     horizontal limit alone it could add only 0.05 m/s^2, and a late brake then became an
-    infeasible re-plan).
+    infeasible re-plan). ``speed_max_m_per_s`` overrides ``feedback_speed_max_m_per_s``
+    (the terminal phase's tighter limit).
     """
     kp, kd = params.position_gain_per_s2, params.velocity_gain_per_s
-    v_corr = _saturate((kp / kd) * np.asarray(position_error_m, dtype=float), params.feedback_speed_max_m_per_s)
+    v_max = params.feedback_speed_max_m_per_s if speed_max_m_per_s is None else speed_max_m_per_s
+    v_corr = _saturate((kp / kd) * np.asarray(position_error_m, dtype=float), v_max)
     a = kd * (np.asarray(velocity_error_m_per_s, dtype=float) + v_corr)
     lim_z = params.feedback_vertical_accel_max_m_per_s2
     return np.concatenate([_saturate(a[:2], params.feedback_accel_max_m_per_s2), np.clip(a[2:], -lim_z, lim_z)])
@@ -364,18 +366,17 @@ def control_command(t_s: float, position_m, velocity_m_per_s, mass_kg: float, re
         return ControlCommand(np.zeros(3), False, "cutoff")
     p_ref, v_ref, a_ref, _ = reference.sample(t_s)
     phase = "track"
-    feedback = params
+    speed_max = params.feedback_speed_max_m_per_s
     if terminal or altitude < params.terminal_gate_altitude_m or t_s >= reference.end_t_s:
         phase = "terminal"
-        feedback = dataclasses.replace(params, feedback_speed_max_m_per_s=min(
-            params.feedback_speed_max_m_per_s, params.terminal_horizontal_speed_max_m_per_s))
+        speed_max = min(speed_max, params.terminal_horizontal_speed_max_m_per_s)
         # Horizontal: hold over the target, at rest. A good plan ends there anyway; a bad one
         # (a late re-plan that found only a long, drifting solution) must not be followed
         # down-range at metres per second.
         p_ref = np.array([target[0], target[1], p_ref[2]])
         v_ref = np.array([0.0, 0.0, v_ref[2]])
         a_ref = np.array([0.0, 0.0, a_ref[2]])
-    a_des = a_ref + feedback_acceleration_m_per_s2(p_ref - r, v_ref - v, feedback)
+    a_des = a_ref + feedback_acceleration_m_per_s2(p_ref - r, v_ref - v, params, speed_max)
     if phase == "terminal":
         # Vertical: a constant, slow descent.
         a_des[2] = params.terminal_velocity_gain_per_s * (

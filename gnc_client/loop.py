@@ -95,12 +95,9 @@ class SensorLink:
     def capture(self, sensor: str, request_id: int, t_s: float, T_scene_sensor: np.ndarray,
                 velocity_m_per_s=None, angular_rate_rad_per_s=None):
         position_m, q = transform_to_pose(T_scene_sensor)
-        motion = {}
-        if velocity_m_per_s is not None:
-            motion["velocity_m_per_s"] = np.asarray(velocity_m_per_s, dtype=float).tolist()
-        if angular_rate_rad_per_s is not None:
-            motion["angular_rate_rad_per_s"] = np.asarray(angular_rate_rad_per_s, dtype=float).tolist()
-        return self.clients[sensor].capture(request_id, float(t_s), position_m.tolist(), q.tolist(), **motion)
+        return self.clients[sensor].capture(request_id, float(t_s), position_m.tolist(), q.tolist(),
+                                            velocity_m_per_s=velocity_m_per_s,
+                                            angular_rate_rad_per_s=angular_rate_rad_per_s)
 
     def close(self) -> None:
         for c in list(self.clients.values()) + [getattr(self, "truth", None)]:

@@ -42,7 +42,8 @@ def servers_of(parent_pid: int) -> list[str]:
     return found
 
 
-def test_sigterm_stops_the_embedded_server(tmp_path):
+def start_landing_with_embedded_server(tmp_path):
+    """A `land` process, once its embedded server has served it; returns it and the server pids."""
     out = tmp_path / "run"
     land = subprocess.Popen([sys.executable, "-m", "tigerstripe.cli", "land", str(SCENE), "--out", str(out),
                              "--quiet", "--no-report"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
@@ -53,6 +54,11 @@ def test_sigterm_stops_the_embedded_server(tmp_path):
     assert log.exists() and '"hello"' in log.read_text(), "the embedded server never served the landing"
     server_pids = servers_of(land.pid)
     assert server_pids
+    return land, server_pids
+
+
+def test_sigterm_stops_the_embedded_server(tmp_path):
+    land, server_pids = start_landing_with_embedded_server(tmp_path)
     land.send_signal(signal.SIGTERM)
     assert land.wait(timeout=60) == 128 + signal.SIGTERM
     time.sleep(1.0)
@@ -61,15 +67,7 @@ def test_sigterm_stops_the_embedded_server(tmp_path):
 
 
 def test_embedded_server_does_not_outlive_a_killed_landing(tmp_path):
-    out = tmp_path / "run"
-    land = subprocess.Popen([sys.executable, "-m", "tigerstripe.cli", "land", str(SCENE), "--out", str(out),
-                             "--quiet", "--no-report"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
-    log = out / "server.log"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and not (log.exists() and '"hello"' in log.read_text()):
-        time.sleep(0.5)
-    server_pids = servers_of(land.pid)
-    assert server_pids
+    land, server_pids = start_landing_with_embedded_server(tmp_path)
     land.kill()  # SIGKILL: no clean-up runs in the landing process
     land.wait(timeout=30)
     deadline = time.monotonic() + 30

@@ -71,16 +71,22 @@ class NavigationBlock:
         self.sensors = sensors  # loop sensor name -> navigator sensor name (or None: not used)
         self.orbital_map = None
         self.prior_dem: PriorDem | None = None
-        self.map_fix_period_s = 2.0
-        self.map_fix_min_altitude_m = 150.0
+        # Consecutive frames see the same terrain, so their fix errors are correlated: one fix per
+        # 6 s, its covariance doubled.  Below 300 m the footprint spans under ~50 map cells.
+        self.map_fix_period_s = 6.0
+        self.map_fix_min_altitude_m = 300.0
+        self.map_fix_inflation = 2.0
         self._last_map_fix_t_s = -math.inf
         self.map_fixes = 0
         self.imu_only = False
         self.use_dem_fix = True
+        # the descent sun (ephemeris) and fill light, to relight the orbital map; None: use it as imaged
+        self.descent_sun_scene: np.ndarray | None = None
+        self.fill_light_fraction = 0.01
 
     def attach_prior_map(self, prior) -> None:
         """Use a :class:`gnc_client.client.PriorMap` (rows south to north) for fixes and the altimeter."""
-        from .navigation.map_relative import OrbitalMap
+        from .navigation.map_relative import OrbitalMap, relit_map
 
         if self.imu_only:
             return
@@ -92,6 +98,10 @@ class NavigationBlock:
         x0 = float(prior.origin_m[0]) + 0.5 * s
         y0 = float(prior.origin_m[1]) + (ny - 0.5) * s
         self.orbital_map = OrbitalMap(img, x0, y0, s, dem_m=dem)
+        map_sun = getattr(prior, "sun_direction_scene", None)
+        if self.descent_sun_scene is not None and map_sun is not None and self.descent_sun_scene[2] > 0:
+            self.orbital_map = relit_map(self.orbital_map, np.asarray(map_sun, float), self.descent_sun_scene,
+                                         self.fill_light_fraction)
         self.prior_dem = PriorDem(prior.origin_m, s, prior.dem_m)
         sigma = max(float(prior.dem_sigma_m), 0.1)
         extras = getattr(prior, "extras", None) or {}
@@ -155,6 +165,8 @@ class NavigationBlock:
                                        config=config)
         block = cls(nav, T_body_sensor, sensors)
         block.imu_only = imu_only
+        block.descent_sun_scene = np.asarray(scene.sun_direction_scene, float)
+        block.fill_light_fraction = float(scene.illumination.fill_light_fraction)
         return block
 
     # -- inputs --------------------------------------------------------------------------
@@ -181,7 +193,8 @@ class NavigationBlock:
         if est.position_m[2] - ground < self.map_fix_min_altitude_m or t_s - self._last_map_fix_t_s < self.map_fix_period_s:
             return
         self._last_map_fix_t_s = t_s
-        fix = self.navigator.map_fix("camera", t_s, np.asarray(image), self.orbital_map, ground_height_m=ground)
+        fix = self.navigator.map_fix("camera", t_s, np.asarray(image), self.orbital_map, ground_height_m=ground,
+                                     covariance_inflation=self.map_fix_inflation)
         if fix.ok:
             self.map_fixes += 1
 

@@ -159,6 +159,11 @@ class NavigatorConfig:
     dem_fix_white_xy_m: float = 2.0
     dem_fix_white_z_m: float = 0.3
     dem_fix_max_rejects: int = 3            # consecutive gate failures before the position is widened
+    # Low in the descent the cloud covers a few DEM cells (a 20 deg Lidar at 100 m: 9 cells of 4 m),
+    # where a horizontal registration on a 1 m-noisy DEM is a guess: on the 10-run default campaign
+    # the horizontal error grew 4-6 m in the last 40 s in 4 of the 5 worst runs.  Below this extent
+    # (the smaller side of the cloud's bounding box, in DEM cells) only the fix's height is used.
+    dem_fix_min_extent_cells: float = 16.0
 
 
 @dataclass(frozen=True)
@@ -669,6 +674,14 @@ class TerrainRelativeNavigator:
         else:
             white = np.array([cfg.dem_fix_floor_xy_m, cfg.dem_fix_floor_xy_m, cfg.dem_fix_floor_z_m])
         R = fix.covariance * cfg.dem_fix_inflation + np.diag(white**2)
+        on_dem = pts[np.all(np.isfinite(pts), axis=1)]
+        extent_cells = float(np.min(np.ptp(on_dem[:, :2], axis=0))) / self.dem.cell_m if len(on_dem) else 0.0
+        axes = [0, 1, 2] if extent_cells >= cfg.dem_fix_min_extent_cells else [2]
+        if len(axes) < 3:
+            keep = axes
+            z, H, R = z[keep], H[keep], R[np.ix_(keep, keep)]
+            if H_l is not None:
+                H_l = {k: v[keep] for k, v in H_l.items()}
         self.state, rep = E.observe_robot(st, "dem_fix", z, H, R, self.config.filter.gate_probability, H_l)
         self.reports.append(rep)
         if rep.n_accepted == 0:
@@ -680,7 +693,9 @@ class TerrainRelativeNavigator:
                 # innovation so that the next fix can pull it back
                 st = self.state
                 P = st.covariance.copy()
-                P[0:3, 0:3] += np.diag(np.asarray(z, float) ** 2)
+                widen = np.zeros(3)
+                widen[axes] = np.asarray(z, float)
+                P[0:3, 0:3] += np.diag(widen**2)
                 self.state = replace(st, covariance=P)
                 self._dem_rejects = 0
                 self._event(t_s, "reset", lid.name + ".dem",
@@ -757,7 +772,7 @@ class TerrainRelativeNavigator:
         return rep
 
     def map_fix(self, sensor: str, t_s: float, image: np.ndarray, orbital_map, ground_height_m: float = 0.0,
-                intrinsics: M.CameraIntrinsics | None = None, **localise_kw):
+                intrinsics: M.CameraIntrinsics | None = None, covariance_inflation: float = 1.0, **localise_kw):
         """Map-relative localisation of one camera frame against ``orbital_map`` -> position fix.
 
         Returns the :class:`~gnc_client.navigation.map_relative.MapFix` (``ok`` False: no update,
@@ -778,7 +793,7 @@ class TerrainRelativeNavigator:
         if not fix.ok:
             self._event(t_s, "dropout", "map_relative", fix.reason)
             return fix
-        self.position_fix(t_s, fix.position_xy_m, fix.covariance_xy)
+        self.position_fix(t_s, fix.position_xy_m, fix.covariance_xy * covariance_inflation)
         return fix
 
     def position_fix(self, t_s: float, position_xy_m, covariance_xy) -> E.UpdateReport | None:

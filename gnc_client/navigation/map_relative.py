@@ -14,6 +14,19 @@ made at a different illumination and the low frequencies (shading gradients) dif
 ``OrbitalMap`` geometry is north-up like a GeoTIFF: pixel (row, col) has its centre at
 ``x = x0_m + col * cell_m``, ``y = y0_m - row * cell_m`` in the scene frame.  The ground under
 the image is ``ground_height_m`` (a plane) or ``dem_m`` sampled on the map grid when given.
+
+**Relighting** (:func:`relit_map`).  The map was imaged from orbit under another sun.  On the
+default scene (descent sun 12 deg high, map sun 25 deg) the cast shadows and the slope shading
+differ so much that descent images correlated with the raw map at NCC 0.05-0.2 from 400 to 1500 m,
+and the few fixes that passed (at 200 m) were 7-11 m off.  The map is therefore relit on board
+with the descent sun (known from the ephemeris): albedo = map image / (shading under the map's sun
++ fill), times the shading under the descent sun, both with cast shadows traced on the map's DEM.
+
+**Template** (:func:`template_cells`).  While braking the lander tilts up to 45 deg and the camera
+looks up to 65 deg off nadir, so the whole footprint runs to the horizon.  Only map cells whose
+line of sight is within ``max_off_nadir_rad`` of the vertical (and inside the image, with their
+DEM height) are used: the template is the largest axis-aligned square of such cells (a chessboard
+distance transform), capped at ``max_half_cells``.
 """
 from __future__ import annotations
 
@@ -48,6 +61,121 @@ class OrbitalMap:
 
     def rowcol_of(self, x, y):
         return (self.y0_m - np.asarray(y)) / self.cell_m, (np.asarray(x) - self.x0_m) / self.cell_m
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, float).reshape(3)
+    n = float(np.linalg.norm(v))
+    if not (np.isfinite(n) and n > 0):
+        raise ValueError(f"sun direction must be a finite non-zero 3-vector, got {v!r}")
+    return v / n
+
+
+def cast_shadow_lit(dem_m: np.ndarray, cell_m: float, to_sun_scene) -> np.ndarray:
+    """1 where a north-up DEM cell sees the sun over the DEM, 0 in cast shadow (horizon march).
+
+    ``to_sun_scene`` is the unit vector toward the sun (ENU).  Each step samples the DEM one cell
+    further toward the sun (bilinear) and compares it with the ray's height; the march stops once
+    the ray is above the highest point of the DEM.
+    """
+    z = np.asarray(dem_m, np.float32)
+    s = _unit(to_sun_scene)
+    if s[2] <= 0:
+        return np.zeros(z.shape, np.float32)
+    horiz = float(np.hypot(s[0], s[1]))
+    if horiz < 1e-9:
+        return np.ones(z.shape, np.float32)
+    # one cell per step along the sun azimuth, in (col, row) = (east, south)
+    dc, dr = s[0] / horiz, -s[1] / horiz
+    rise_per_step = cell_m * s[2] / horiz
+    rows, cols = np.indices(z.shape, dtype=np.float32)
+    horizon = np.full(z.shape, -np.inf, np.float32)
+    relief = float(np.nanmax(z) - np.nanmin(z))
+    steps = int(np.ceil(relief / max(rise_per_step, 1e-6))) + 1
+    steps = min(steps, int(np.hypot(*z.shape)) + 1)
+    for k in range(1, steps + 1):
+        ahead = cv2.remap(z, cols + np.float32(k * dc), rows + np.float32(k * dr), cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REPLICATE)
+        np.maximum(horizon, ahead - np.float32(k * rise_per_step), out=horizon)
+    return (z >= horizon).astype(np.float32)
+
+
+def _shading(dem_m: np.ndarray, cell_m: float, to_sun_scene, lunar_lambert_w: float) -> np.ndarray:
+    """Lunar-Lambert shading factor (no albedo) seen from the zenith, with cast shadows."""
+    z = np.asarray(dem_m, np.float64)
+    s = _unit(to_sun_scene)
+    d_drow, d_dcol = np.gradient(z, cell_m)
+    gx, gy = d_dcol, -d_drow                     # rows run south
+    inv = 1.0 / np.sqrt(gx * gx + gy * gy + 1.0)
+    mu0 = np.clip((-gx * s[0] - gy * s[1] + s[2]) * inv, 0.0, None)
+    mu = inv
+    w = lunar_lambert_w
+    shade = w * 2.0 * mu0 / np.maximum(mu0 + mu, 1e-9) + (1.0 - w) * mu0
+    return shade * cast_shadow_lit(dem_m, cell_m, s)
+
+
+def relit_map(omap: OrbitalMap, map_sun_scene, descent_sun_scene, fill_fraction: float = 0.01,
+              lunar_lambert_w: float = 0.5) -> OrbitalMap:
+    """The orbital map as it would look under the descent sun (module text).
+
+    Needs ``omap.dem_m``.  Where the map's own sun left the ground too dark to read its albedo
+    (shading + fill under a tenth of the median), the median albedo is used.
+    """
+    if omap.dem_m is None:
+        raise ValueError("relit_map needs an OrbitalMap with dem_m")
+    if not (np.isfinite(fill_fraction) and fill_fraction >= 0):
+        raise ValueError(f"fill_fraction must be finite and >= 0, got {fill_fraction!r}")
+    img = np.asarray(omap.image, np.float64)
+    shade_map = _shading(omap.dem_m, omap.cell_m, map_sun_scene, lunar_lambert_w) + fill_fraction
+    shade_new = _shading(omap.dem_m, omap.cell_m, descent_sun_scene, lunar_lambert_w) + fill_fraction
+    readable = shade_map > 0.1 * float(np.median(shade_map))
+    albedo = np.where(readable, img / np.maximum(shade_map, 1e-12), np.nan)
+    albedo = np.where(np.isfinite(albedo), albedo, np.nanmedian(albedo))
+    lo, hi = np.percentile(albedo, [1, 99])
+    albedo = np.clip(albedo, lo, hi)
+    return OrbitalMap((albedo * shade_new).astype(np.float32), omap.x0_m, omap.y0_m, omap.cell_m, omap.dem_m)
+
+
+def template_cells(intr: CameraIntrinsics, T_scene_camera: np.ndarray, omap: OrbitalMap, ground_height_m: float,
+                   margin_cells: int, max_off_nadir_rad: float = np.radians(60.0), max_half_cells: int = 96,
+                   max_grid: int = 256) -> tuple[np.ndarray, np.ndarray] | str:
+    """Rows and columns (1-D ranges) of the template square, or the reason there is none (module text)."""
+    T = np.asarray(T_scene_camera, float)
+    c = T[:3, 3]
+    height = float(c[2] - ground_height_m)
+    if not height > 0:
+        return "camera is below the ground plane"
+    H, W = np.asarray(omap.image).shape
+    radius_cells = height * np.tan(max_off_nadir_rad) / omap.cell_m + 2.0
+    r_c, c_c = omap.rowcol_of(c[0], c[1])
+    lo_r = max(int(np.floor(r_c - radius_cells)), margin_cells)
+    hi_r = min(int(np.ceil(r_c + radius_cells)), H - 1 - margin_cells)
+    lo_c = max(int(np.floor(c_c - radius_cells)), margin_cells)
+    hi_c = min(int(np.ceil(c_c + radius_cells)), W - 1 - margin_cells)
+    if hi_r - lo_r < 8 or hi_c - lo_c < 8:
+        return "search window leaves the orbital map"
+    stride = max(1, int(np.ceil(max(hi_r - lo_r, hi_c - lo_c) / max_grid)))
+    rr, cc = np.meshgrid(np.arange(lo_r, hi_r + 1, stride), np.arange(lo_c, hi_c + 1, stride), indexing="ij")
+    x, y = omap.xy_of(rr, cc)
+    z = np.asarray(omap.dem_m, float)[rr, cc] if omap.dem_m is not None else np.full(x.shape, float(ground_height_m))
+    d = np.stack([x - c[0], y - c[1], z - c[2]], -1)
+    pc = d @ T[:3, :3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = intr.fx_px * pc[..., 0] / pc[..., 2] + intr.cx_px
+        v = intr.fy_px * pc[..., 1] / pc[..., 2] + intr.cy_px
+        off_nadir = np.arctan2(np.hypot(d[..., 0], d[..., 1]), -d[..., 2])
+    ok = ((pc[..., 2] > 0) & (u >= 0) & (u <= intr.width_px - 1) & (v >= 0) & (v <= intr.height_px - 1)
+          & (off_nadir <= max_off_nadir_rad))
+    if not ok.any():
+        return f"no map cell within {np.degrees(max_off_nadir_rad):.0f} deg of nadir is in the image"
+    padded = np.pad(ok.astype(np.uint8), 1)
+    dist = cv2.distanceTransform(padded, cv2.DIST_C, 3)[1:-1, 1:-1]
+    i, j = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    half = min(int(dist[i, j] - 1) * stride, max_half_cells)
+    if half < 4:
+        return f"footprint only {2 * half + 1}x{2 * half + 1} map cells"
+    r0, c0 = int(rr[i, j]), int(cc[i, j])
+    return np.arange(r0 - half, r0 + half + 1), np.arange(c0 - half, c0 + half + 1)
 
 
 @dataclass(frozen=True)
@@ -111,7 +239,8 @@ def _parabola(vm: float, v0: float, vp: float) -> float:
 def localise(image: np.ndarray, intr: CameraIntrinsics, T_scene_camera: np.ndarray, T_scene_body: np.ndarray,
              omap: OrbitalMap, sigma_xy_m: float, ground_height_m: float = 0.0, n_sigma: float = 3.0,
              min_ncc: float = 0.3, min_peak_ratio: float = 1.15, min_sigma_cells: float = 0.3,
-             attitude_sigma_rad: float = 0.0) -> MapFix:
+             attitude_sigma_rad: float = 0.0, max_off_nadir_rad: float = np.radians(60.0),
+             max_half_cells: int = 96, min_margin_cells: int = 10, lobe_radius_cells: int = 6) -> MapFix:
     """Absolute horizontal fix of the body from one descent image (see module docstring).
 
     ``T_scene_camera`` / ``T_scene_body`` are the *estimated* poses; ``sigma_xy_m`` the current
@@ -122,32 +251,13 @@ def localise(image: np.ndarray, intr: CameraIntrinsics, T_scene_camera: np.ndarr
     body_xy = np.asarray(T_scene_body, float)[:2, 3]
     nan2 = np.full(2, np.nan)
     fail = lambda why: MapFix(False, nan2, np.full((2, 2), np.nan), nan2, float("nan"), float("nan"), why)
-    # footprint: ground points of the four image corners
-    corners = np.array([[0, 0], [intr.width_px - 1, 0], [0, intr.height_px - 1], [intr.width_px - 1, intr.height_px - 1]], float)
-    rays = np.stack([(corners[:, 0] - intr.cx_px) / intr.fx_px, (corners[:, 1] - intr.cy_px) / intr.fy_px, np.ones(4)], 1) @ T_sc[:3, :3].T
-    if np.any(rays[:, 2] >= -1e-6):
-        return fail("camera does not see the ground with all four corners")
-    s = (ground_height_m - T_sc[2, 3]) / rays[:, 2]
-    if np.any(s <= 0):
-        return fail("camera is below the ground plane")
-    foot = T_sc[:3, 3] + s[:, None] * rays
-    r_f, c_f = omap.rowcol_of(foot[:, 0], foot[:, 1])
-    # template: the axis-aligned square inscribed in the footprint quad (any yaw)
-    quad = np.stack([r_f, c_f], 1)[[0, 1, 3, 2]]
-    centre = quad.mean(axis=0)
-    edges = np.roll(quad, -1, axis=0) - quad
-    normals = np.stack([-edges[:, 1], edges[:, 0]], 1) / np.linalg.norm(edges, axis=1, keepdims=True)
-    half = float(np.min(np.abs(np.einsum("ij,ij->i", centre - quad, normals)))) / np.sqrt(2.0)
-    rows = np.arange(int(np.ceil(centre[0] - half)), int(np.floor(centre[0] + half)) + 1)
-    cols = np.arange(int(np.ceil(centre[1] - half)), int(np.floor(centre[1] + half)) + 1)
-    if len(rows) < 8 or len(cols) < 8:
-        return fail(f"footprint only {len(rows)}x{len(cols)} map cells")
-    margin = int(np.ceil(max(3.0, n_sigma * sigma_xy_m / omap.cell_m)))
-    H, W = np.asarray(omap.image).shape
+    margin = int(np.ceil(max(min_margin_cells, n_sigma * sigma_xy_m / omap.cell_m)))
+    cells = template_cells(intr, T_sc, omap, ground_height_m, margin, max_off_nadir_rad, max_half_cells)
+    if isinstance(cells, str):
+        return fail(cells)
+    rows, cols = cells
     R0, R1 = rows[0] - margin, rows[-1] + margin
     C0, C1 = cols[0] - margin, cols[-1] + margin
-    if R0 < 0 or C0 < 0 or R1 >= H or C1 >= W:
-        return fail("search window leaves the orbital map")
     patch, valid = project_to_map_grid(image, intr, T_sc, omap, rows, cols, ground_height_m)
     if valid.mean() < 0.9:
         return fail(f"only {valid.mean():.0%} of the template is inside the image")
@@ -156,29 +266,55 @@ def localise(image: np.ndarray, intr: CameraIntrinsics, T_scene_camera: np.ndarr
     ncc = cv2.matchTemplate(search, tmpl, cv2.TM_CCOEFF_NORMED)
     _, peak, _, (pc, pr) = cv2.minMaxLoc(ncc)
     # second peak outside the main lobe
-    masked = ncc.copy()
-    cv2.circle(masked, (pc, pr), 3, -1.0, -1)
-    second = float(masked.max())
     if peak < min_ncc:
         return fail(f"peak NCC {peak:.2f} below {min_ncc}")
-    if second > 0 and peak / second < min_peak_ratio:
+    # Along a canyon or a shadow edge the peak is a ridge: well placed across it, weak along it.
+    # A quadratic fit of the peak gives the full 2x2 information (cells: col, row), so a ridge
+    # gives a fix that constrains only its strong direction instead of being refused as ambiguous.
+    d_cr, cov_cr = _fit_peak(ncc, pr, pc, peak, min_sigma_cells, float(margin))
+    # a second peak is an ambiguity only when it is more than 3 sigma away along that information
+    masked = ncc.copy()
+    cv2.circle(masked, (pc, pr), lobe_radius_cells, -1.0, -1)
+    _, second, _, (sc, sr) = cv2.minMaxLoc(masked)
+    second = float(second)
+    step = np.array([sc - pc, sr - pr], float)
+    if second > 0 and peak / second < min_peak_ratio and step @ np.linalg.solve(cov_cr, step) > 9.0:
         return fail(f"ambiguous peak: {peak:.2f} vs {second:.2f}")
-    dr = dc = 0.0
-    if 0 < pr < ncc.shape[0] - 1:
-        dr = _parabola(ncc[pr - 1, pc], ncc[pr, pc], ncc[pr + 1, pc])
-    if 0 < pc < ncc.shape[1] - 1:
-        dc = _parabola(ncc[pr, pc - 1], ncc[pr, pc], ncc[pr, pc + 1])
-    off_r = pr + dr - margin
-    off_c = pc + dc - margin
+    off_c = pc + d_cr[0] - margin
+    off_r = pr + d_cr[1] - margin
     # the terrain the camera sees lies (off_r, off_c) cells from where the estimate put it:
     # the camera is displaced by the same amount
     offset = np.array([off_c * omap.cell_m, -off_r * omap.cell_m])
-    # covariance from the peak curvature: NCC ~ peak - k/2 d^2 ; sigma^2 ~ (1 - peak) / k (cells^2)
-    def curv(a, b, c):
-        return max(-(a - 2 * b + c), 1e-6)
-    kr = curv(ncc[max(pr - 1, 0), pc], ncc[pr, pc], ncc[min(pr + 1, ncc.shape[0] - 1), pc])
-    kc = curv(ncc[pr, max(pc - 1, 0)], ncc[pr, pc], ncc[pr, min(pc + 1, ncc.shape[1] - 1)])
-    s2r = max((1.0 - peak) / kr, min_sigma_cells**2)
-    s2c = max((1.0 - peak) / kc, min_sigma_cells**2)
-    cov = np.diag([s2c, s2r]) * omap.cell_m**2 + np.eye(2) * (float(T_sc[2, 3] - ground_height_m) * attitude_sigma_rad) ** 2
+    J = np.diag([omap.cell_m, -omap.cell_m])             # (col, row) cells -> (x, y) metres
+    cov = J @ cov_cr @ J.T + np.eye(2) * (float(T_sc[2, 3] - ground_height_m) * attitude_sigma_rad) ** 2
     return MapFix(True, body_xy + offset, cov, offset, float(peak), second)
+
+
+def _fit_peak(ncc: np.ndarray, pr: int, pc: int, peak: float, min_sigma_cells: float, max_sigma_cells: float,
+              radius: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-cell peak offset (col, row) and its 2x2 covariance in cells^2 from a quadratic fit.
+
+    NCC ~ peak - 1/2 d^T K d near the peak; the covariance is (1 - peak) K^-1 with its
+    eigenvalues kept within [min_sigma_cells^2, max_sigma_cells^2] (a flat direction carries
+    no information: it gets the search radius).
+    """
+    r0, r1 = max(pr - radius, 0), min(pr + radius, ncc.shape[0] - 1)
+    c0, c1 = max(pc - radius, 0), min(pc + radius, ncc.shape[1] - 1)
+    rr, cc = np.mgrid[r0:r1 + 1, c0:c1 + 1]
+    dx, dy = (cc - pc).ravel().astype(float), (rr - pr).ravel().astype(float)
+    A = np.stack([np.ones_like(dx), dx, dy, dx * dx, dx * dy, dy * dy], 1)
+    if A.shape[0] < 6 or np.linalg.matrix_rank(A) < 6:
+        return np.zeros(2), np.eye(2) * max_sigma_cells**2
+    coef = np.linalg.lstsq(A, ncc[r0:r1 + 1, c0:c1 + 1].ravel().astype(float), rcond=None)[0]
+    K = -np.array([[2 * coef[3], coef[4]], [coef[4], 2 * coef[5]]])
+    w, V = np.linalg.eigh(0.5 * (K + K.T))
+    var = np.clip((1.0 - peak) / np.maximum(w, 1e-9), min_sigma_cells**2, max_sigma_cells**2)
+    cov = (V * var) @ V.T
+    strong = w > 1e-9
+    d = np.zeros(2)
+    if strong.any():
+        # Newton step within the strong directions only, at most one cell
+        g = coef[1:3]
+        d = V[:, strong] @ ((V[:, strong].T @ g) / w[strong])
+        d = np.clip(d, -1.0, 1.0)
+    return d, cov

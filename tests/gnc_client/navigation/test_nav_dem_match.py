@@ -77,3 +77,35 @@ def test_attitude_jacobian_predicts_the_fit_of_a_rotated_cloud(dem):
     shift_resid = np.einsum("ni,ni->n", J, np.cross(dth, a))
     t_ls = np.linalg.lstsq(J * np.sqrt(w)[:, None], shift_resid * np.sqrt(w), rcond=None)[0]
     np.testing.assert_allclose(translation_attitude_jacobian(J, w, a) @ dth, t_ls, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("half_m, horizontal", [(200.0, True), (25.0, False)])
+def test_a_small_cloud_fixes_only_the_height(dem, half_m, horizontal):
+    """Through the navigator: a cloud spanning under dem_fix_min_extent_cells DEM cells (low in
+    the descent) updates the height only; a wide one the full position."""
+    from gnc_client.navigation import ekf_slam as E
+    from gnc_client.navigation import fusion as FU
+    from gnc_client.navigation.geometry import matrix_to_quat
+
+    from . import synthetic as S
+
+    rng = np.random.default_rng(4)
+    R = S.nadir_attitude(0.0)
+    c_true = np.array([120.0, -80.0, 600.0])
+    err = np.array([9.0, -7.0, 3.0])
+    scene_pts = _cloud(rng, centre=c_true[:2], half=half_m, noise_m=0.05)
+    sensor_pts = (scene_pts - c_true) @ R                     # what the Lidar reports (its frame = body)
+    st = E.initial_state(0.0, c_true + err, [0, 0, 0], matrix_to_quat(R), sigma_position_m=15.0,
+                         sigma_attitude_rad=1e-4)
+    cfg = FU.NavigatorConfig(dem_fix_bias=False)
+    nav = FU.TerrainRelativeNavigator(st, S.gravity, [], lidar=FU.LidarMount("lidar", np.eye(4), np.radians(20)),
+                                      config=cfg)
+    nav.dem = dem
+    rep = nav.dem_fix(0.0, sensor_pts)
+    assert rep is not None and rep.n_accepted == 1
+    moved = nav.state.position_m - (c_true + err)
+    assert abs(nav.state.position_m[2] - c_true[2]) < 1.0            # the height is fixed either way
+    if horizontal:
+        assert np.linalg.norm(nav.state.position_m[:2] - c_true[:2]) < 0.5 * np.linalg.norm(err[:2])
+    else:
+        assert np.all(np.abs(moved[:2]) < 0.05)                      # the horizontal is left alone

@@ -54,7 +54,7 @@ def test_featureless_map_refused(site):
     img = S.render_nadir(hi_desc, CELL_HI, X0, Y0, intr, transform(R, np.array([0.0, 0.0, 400.0])))
     fix = MR.localise(img, intr, transform(R, np.array([0.0, 0.0, 400.0])), np.eye(4), flat, 10.0)
     assert not fix.ok and fix.reason
-    off = MR.localise(img, intr, transform(R, np.array([790.0, 0.0, 400.0])), np.eye(4), omap, 10.0)
+    off = MR.localise(img, intr, transform(R, np.array([2000.0, 0.0, 400.0])), np.eye(4), omap, 10.0)
     assert not off.ok and "leaves" in off.reason
 
 
@@ -71,5 +71,91 @@ def test_map_fix_through_navigator(site):
     nav = FU.TerrainRelativeNavigator(st, S.gravity, [cam])
     fix = nav.map_fix("nav_cam", 0.0, img, omap, ground_height_m=0.0)
     assert fix.ok, fix.reason
-    assert np.linalg.norm(nav.state.position_m[:2] - p_true[:2]) < 4.0
+    # the fix sigma (peak curvature) is 4-7 m here, against the prior's 15 m
+    assert np.linalg.norm(nav.state.position_m[:2] - p_true[:2]) < 0.25 * np.hypot(18.0, 12.0)
     assert np.sqrt(nav.state.position_covariance[0, 0]) < 8.0
+
+
+def test_cast_shadow_falls_away_from_the_sun():
+    """A 40 m pillar on flat ground, sun in the east at 45 deg: shadow 40 m long to the west."""
+    cell = 2.0
+    dem = np.zeros((101, 101))
+    dem[48:53, 48:53] = 40.0                              # pillar around col/row 50 (x = 100 m)
+    sun = np.array([np.cos(np.radians(45)), 0.0, np.sin(np.radians(45))])    # toward +x (east)
+    lit = MR.cast_shadow_lit(dem, cell, sun)
+    row = lit[50]
+    assert np.all(row[53:] == 1)                          # the sunward side is lit
+    shadow = np.where(row[:48] == 0)[0]
+    length_m = (48 - shadow.min()) * cell
+    assert abs(length_m - 40.0) <= 2 * cell, length_m     # tan(45) = 1: as long as the pillar is high
+    assert np.all(lit[:40] == 1) and np.all(lit[61:] == 1)   # nothing north or south of it
+    assert MR.cast_shadow_lit(dem, cell, [0, 0, 1]).all()    # sun at the zenith
+    assert not MR.cast_shadow_lit(dem, cell, [1, 0, -0.1]).any()   # sun below the horizon
+
+
+def test_relit_map_looks_like_the_descent_sun():
+    """A map made under one sun, relit to another, correlates with that sun's shading far better."""
+    rng = np.random.default_rng(3)
+    n = 300
+    dem = 8.0 * S.noise_texture(n, rng, ((6, 1.0), (20, 2.0)))
+    albedo = 0.6 + 0.1 * S.noise_texture(n, rng, ((2, 1.0),))
+    def sun(az_deg, el_deg):                               # toward the sun; azimuth from north toward east
+        az, el = np.radians(az_deg), np.radians(el_deg)
+        return np.array([np.sin(az) * np.cos(el), np.cos(az) * np.cos(el), np.sin(el)])
+    s_map, s_desc = sun(120, 25), sun(200, 15)
+    shade = lambda s: MR._shading(dem, 4.0, s, 0.5)
+    image_map = albedo * (shade(s_map) + 0.01)
+    truth = albedo * (shade(s_desc) + 0.01)
+    omap = MR.OrbitalMap(image_map.astype(np.float32), 0.0, 0.0, 4.0, dem_m=dem.astype(np.float32))
+    relit = np.asarray(MR.relit_map(omap, s_map, s_desc, 0.01).image, float)
+    corr = lambda a, b: float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
+    assert corr(relit, truth) > 0.95
+    assert corr(image_map, truth) < corr(relit, truth) - 0.2
+
+
+def test_template_stays_near_nadir_when_the_camera_looks_far_off_it(site):
+    """Camera 65 deg off nadir (a 45 deg braking tilt + 20 deg mount): the footprint runs to the
+    horizon; the template uses only cells within 60 deg of nadir, all of them inside the image."""
+    omap, hi_desc, rng = site
+    intr = M.CameraIntrinsics.from_fov(512, 512, np.radians(40))
+    from scipy.spatial.transform import Rotation
+    R = Rotation.from_rotvec([np.radians(65), 0, 0]).as_matrix() @ S.nadir_attitude(0.0)
+    c = np.array([0.0, 0.0, 500.0])
+    T = transform(R, c)
+    cells = MR.template_cells(intr, T, omap, 0.0, margin_cells=10)
+    assert not isinstance(cells, str), cells
+    rows, cols = cells
+    rr, cc = np.meshgrid(rows, cols, indexing="ij")
+    x, y = omap.xy_of(rr, cc)
+    off_nadir = np.degrees(np.arctan2(np.hypot(x - c[0], y - c[1]), c[2]))
+    assert off_nadir.max() <= 60.5
+    patch, valid = MR.project_to_map_grid(np.ones((512, 512), np.float32), intr, T, omap, rows, cols)
+    assert valid.all()
+    assert len(rows) >= 40                                  # a usable template (160 m), not a sliver
+
+
+def test_a_ridge_gives_a_fix_across_it_only():
+    """Terrain that varies only across one direction (a canyon wall): the fix is kept, with its
+    uncertainty long along the ridge and short across it, and right across it."""
+    cell = 4.0
+    n = 300
+    rng = np.random.default_rng(8)
+    across = np.array([np.cos(np.radians(30)), -np.sin(np.radians(30))])   # unit vector across the ridge (x, y)
+    rows, cols = np.mgrid[0:n, 0:n]
+    x, y = cols * cell, -rows * cell
+    u = x * across[0] + y * across[1]
+    texture = np.sin(u / 9.0) + 0.5 * np.sin(u / 23.0 + 1.0) + 0.01 * rng.normal(size=u.shape)
+    omap = MR.OrbitalMap(texture.astype(np.float32), 0.0, 0.0, cell)
+    hi = cv2.resize(texture.astype(np.float32), (n * 4, n * 4), interpolation=cv2.INTER_LINEAR)
+    intr = M.CameraIntrinsics.from_fov(512, 512, np.radians(40))
+    R = S.nadir_attitude(0.0)
+    p_true = np.array([600.0, -600.0, 500.0])
+    img = S.render_nadir(hi, 1.0, -1.5, 1.5, intr, transform(R, p_true))
+    p_est = p_true + np.array([6.0, 7.0, 0.0])
+    fix = MR.localise(img, intr, transform(R, p_est), transform(R, p_est), omap, sigma_xy_m=10.0)
+    assert fix.ok, fix.reason
+    w, V = np.linalg.eigh(fix.covariance_xy)
+    assert np.sqrt(w[1] / w[0]) > 3.0                      # long along the ridge
+    assert abs(abs(V[:, 0] @ across) - 1.0) < 0.05         # short across it
+    err = fix.position_xy_m - p_true[:2]
+    assert abs(err @ across) < 2.0                         # right across the ridge, to half a cell

@@ -72,10 +72,12 @@ class NavigationBlock:
         self.orbital_map = None
         self.prior_dem: PriorDem | None = None
         # Consecutive frames see the same terrain, so their fix errors are correlated: one fix per
-        # 6 s, its covariance doubled.  Below 300 m the footprint spans under ~50 map cells.
+        # 6 s.  Measured on 23 true-pose renders of the default scene (400-1200 m): across the canyon
+        # the fixes are off by -0.4 +- 1.1 m against a stated sigma of 4-5 m, so their covariance is
+        # used as it is.  Below 300 m the footprint spans under ~50 map cells.
         self.map_fix_period_s = 6.0
         self.map_fix_min_altitude_m = 300.0
-        self.map_fix_inflation = 2.0
+        self.map_fix_inflation = 1.0
         self._last_map_fix_t_s = -math.inf
         self.map_fixes = 0
         self.imu_only = False

@@ -22,8 +22,11 @@ lamp beside the lens with 1/r^2 fall-off, procedural sub-metre bump and
 albedo noise faded below the pixel footprint. The sun's shadow map is an
 orthographic light view fitted around the camera's footprint on the terrain
 (rays through an 11 x 11 grid of pixels, intersected with the height field),
-so its texels go where the camera looks; normal offset, slope-scaled depth
-bias and 3 x 3 PCF keep lit slopes free of acne.
+so its texels go where the camera looks; a slope-scaled depth bias and 3 x 3
+PCF keep lit slopes free of acne. Casters are drawn at the highest point of
+each coarse vertex's window, and tiles under every receiver's sun ray are
+culled (terrain_gpu.keep_shadow_casters), so that low-sun shadows keep their
+length and place.
 """
 from __future__ import annotations
 
@@ -43,15 +46,22 @@ from . import radiometry
 from .context import ThreadBoundContext
 from .noise import AUTO_EXPOSURE_TARGET_FRACTION, DetectorModel, auto_exposure_s, expose, request_rng
 from .raycast import HeightSampler, intersect_heightfield
-from .terrain_gpu import DEFAULT_TILE_CELLS, TerrainGPU, frustum_planes
+from .terrain_gpu import DEFAULT_TILE_CELLS, TerrainGPU, frustum_planes, keep_shadow_casters
 
 # Triangle legs 2-4 output pixels (a triangle covers 2-8 px^2). llvmpipe pays per triangle on
 # one thread for set-up; at 2.83 px (1-4 px^2) a 1024^2 frame drew twice the triangles for no
 # gain in ORB matches (bench_render.py, test_render_orb.py).
 DEFAULT_LOD_PIXELS = 4.0
-# Shadow casters two strides coarser than the receivers; the slope-scaled depth bias covers the
-# gap. With one stride the shadow pass drew ~1M triangles at 100 m, more than the camera pass.
-SHADOW_LOD_FACTOR = 4.0
+# Shadow casters at up to one stride coarser than the receivers, each coarse vertex at its
+# window's highest point (terrain_gpu.max_prefilter). Under a 12 deg sun a shadow is 4.7x as
+# long as its caster is high: box-averaged casters two strides coarser shortened them by a
+# quarter and put shadow edges metres toward the sun (test_low_sun_shadow_has_the_analytic_...),
+# which biased map-relative navigation fixes by ~7 m across the canyon (now 0.0 +- 1.1 m on 23
+# true-pose frames). Factor 1 cost 0.44 s at 300 m (bench_render.py); 2 overshot the shadows.
+SHADOW_LOD_FACTOR = 1.5
+# Receivers lie between the footprint's sample points: casters are kept down to this much below
+# the lowest sample's sun ray (keep_shadow_casters).
+SHADOW_RECEIVER_MARGIN_M = 20.0
 # Shadow texels of 1.5 output pixels where the nearest quarter of the footprint lies: the PCF
 # filter spans 3 x 3 texels, so finer texels only sharpen a penumbra the noise hides anyway.
 SHADOW_TEXEL_PIXELS = 1.5
@@ -442,6 +452,8 @@ class CameraRenderer:
                                     self.shadow_map_px, texel_target_m=SHADOW_TEXEL_PIXELS * d25 * rad_per_px)
                 sel_sh = self.gpu.select(box.planes_world, view.eye_m, rad_per_px,
                                          self.lod_pixels * SHADOW_LOD_FACTOR)
+                sel_sh = keep_shadow_casters(self.gpu.tiles, sel_sh, np.array(self.shading.to_sun), fp,
+                                             margin_m=SHADOW_RECEIVER_MARGIN_M)
                 self.shadow_fbo.use()
                 S = box.size_px
                 ctx.viewport = (0, 0, S, S)
@@ -449,6 +461,7 @@ class CameraRenderer:
                 ps = self.prog_shadow
                 ps.write("u_vp", mat_bytes(box.vp_shift))
                 ps.set("u_shift", tuple(view.eye_m))
+                ps.set("u_caster_heights", 1)
                 shadow_tris = self.gpu.draw(ps, sel_sh)
                 texel = box.texel_m
                 p = self.prog

@@ -3,7 +3,7 @@
 Layout
 ------
 Each level becomes one RGBA32UI texture atlas of packed vertex layers
-(:func:`pack_layers`): height_m, normal, albedo, ice fraction (material == 1)
+(:func:`pack_layers`): height_m, shadow-caster height_m, albedo, ice fraction (material == 1)
 and an auxiliary channel (temperature_K for the optical camera, emitted band
 radiance for the thermal camera), read with a single texelFetch per vertex
 (llvmpipe shades vertices on one thread, so vertex work is what LOD saves);
@@ -248,6 +248,30 @@ def select_tiles(levels: list[LevelTiles], planes: np.ndarray, eye_m: np.ndarray
     return TileSelection(tuple(tiles), tuple(strides))
 
 
+def keep_shadow_casters(levels: list[LevelTiles], selection: TileSelection, to_sun: np.ndarray,
+                        receivers_m: np.ndarray, margin_m: float) -> TileSelection:
+    """Drop the tiles of a shadow-pass selection that cannot shadow any receiver point.
+
+    Along a sun ray ``q(p) = p_z - s_z (s . p)`` is constant (s the unit vector toward the sun),
+    and terrain at ``t`` blocks the ray from a receiver ``f`` only if ``q(t) >= q(f)``: a tile whose
+    highest ``q`` (a linear function: the max is at a corner of its box) is below every receiver's
+    ``q`` lies under all their sun rays.  ``margin_m`` covers receivers between the sample points.
+    Under a low sun the light box reaches a kilometre toward the sun, and most of it is such terrain.
+    """
+    s = np.asarray(to_sun, float) / np.linalg.norm(to_sun)
+    w = np.array([0.0, 0.0, 1.0]) - s[2] * s                   # q(p) = w . p
+    q_min = float(np.min(np.asarray(receivers_m, float) @ w)) - margin_m
+    tiles, strides = [], []
+    for lt, ids, sl in zip(levels, selection.tiles, selection.stride_log2):
+        b = lt.aabb_m[ids]
+        # max of w . p over the box: per axis, the bound that w's sign picks
+        q_max = sum(np.where(w[k] >= 0, b[:, 2 * k + 1], b[:, 2 * k]) * w[k] for k in range(3))
+        keep = q_max >= q_min
+        tiles.append(ids[keep])
+        strides.append(sl[keep])
+    return TileSelection(tuple(tiles), tuple(strides))
+
+
 def indirect_commands(lt: LevelTiles, ids: np.ndarray, stride_log2: np.ndarray) -> np.ndarray:
     """(k, 5) uint32 DrawElementsIndirectCommand rows: count, instances, firstIndex, baseVertex, baseInstance."""
     cmd = np.zeros((ids.size, 5), dtype=np.uint32)
@@ -306,16 +330,29 @@ def grid_normals(h: np.ndarray, spacing_m: float) -> np.ndarray:
     return np.stack([-dzdx * inv, -dzdy * inv], -1)
 
 
-def pack_layers(layers: np.ndarray, spacing_m: float) -> np.ndarray:
+def max_prefilter(h: np.ndarray, stride: int) -> np.ndarray:
+    """Max of an (n, n) grid over the same windows as :func:`box_prefilter` (shadow-caster heights)."""
+    from scipy.ndimage import maximum_filter1d
+
+    size = 2 * (stride // 2) + 1
+    out = np.asarray(h, np.float32)
+    for axis in (0, 1):
+        out = maximum_filter1d(out, size, axis=axis, mode="nearest")
+    return np.ascontiguousarray(out[::stride, ::stride])
+
+
+def pack_layers(layers: np.ndarray, spacing_m: float, caster_height_m: np.ndarray | None = None) -> np.ndarray:
     """(m, m, 4) float layers -> (m, m, 4) uint32 texels read by terrain.vert with one texelFetch.
 
-    x: height_m (float32 bits); y: normal x, y (packHalf2x16); z: albedo / 2 and ice fraction
-    (packUnorm2x16; albedo up to 2); w: aux (float32 bits).
+    x: height_m (float32 bits); y: shadow-caster height_m (float32 bits: the max over the
+    prefilter window, so that a coarse caster keeps its crests and its shadow its length; the
+    height itself at stride 1); z: albedo / 2 and ice fraction (packUnorm2x16; albedo up to 2);
+    w: aux (float32 bits). ``spacing_m`` is kept for the callers' symmetry with the grids.
     """
     out = np.empty(layers.shape, dtype=np.uint32)
     out[..., 0] = np.ascontiguousarray(layers[..., 0], dtype=np.float32).view(np.uint32)
-    nrm = grid_normals(layers[..., 0], spacing_m).astype(np.float16).view(np.uint16).astype(np.uint32)
-    out[..., 1] = nrm[..., 0] | (nrm[..., 1] << 16)
+    caster = layers[..., 0] if caster_height_m is None else caster_height_m
+    out[..., 1] = np.ascontiguousarray(caster, dtype=np.float32).view(np.uint32)
     a = np.rint(np.clip(layers[..., 1] / 2.0, 0.0, 1.0) * 65535.0).astype(np.uint32)
     ice = np.rint(np.clip(layers[..., 2], 0.0, 1.0) * 65535.0).astype(np.uint32)
     out[..., 2] = a | (ice << 16)
@@ -335,7 +372,8 @@ def layer_atlas(layers: np.ndarray, max_stride_log2: int, spacing_m: float = 1.0
     offsets = [(0, 0)]
     x = 0
     for k, g in enumerate(grids, start=1):
-        atlas[n:n + g.shape[0], x:x + g.shape[1]] = pack_layers(g, spacing_m * (1 << k))
+        atlas[n:n + g.shape[0], x:x + g.shape[1]] = pack_layers(g, spacing_m * (1 << k),
+                                                                max_prefilter(layers[..., 0], 1 << k))
         offsets.append((x, n))
         x += g.shape[1]
     return atlas, offsets

@@ -153,6 +153,37 @@ def test_shadow_mask_matches_analytic_box_shadow():
     print("shadow agreement", agree, "shadowed fraction", tm.mean())
 
 
+def test_low_sun_shadow_has_the_analytic_length_and_place():
+    """Under a 12 deg sun a shadow is 4.7x as long as its caster is high, so any lift of the
+    receiver (normal offset) or lowering of the caster (coarse casters) shows up 4.7x on the
+    ground: the rendered shadow must cover the analytic one in area and place (map-relative
+    navigation correlates shadow edges with an orbital map, so a shifted edge is a position bias)."""
+    terr = synthetic_terrain(LEVELS, box_height, albedo_fn=lambda X, Y: 0.8 + 0.0 * X)
+    intr = CameraIntrinsics.from_fov(160, 160, 60.0)
+    s = sun(300.0, 12.0)                     # shadow 23.5 m long toward the south-east
+    sh = OpticalShading(tuple(s), 14.9, 0.01, detail=False)
+    T = pose(NADIR, [20.0, -12.0, 60.0])
+    lit_r = CameraRenderer(terr, intr, sh, shadows=False)
+    lit, _ = lit_r.render_radiance(T, 60.0)
+    lit_r.release()
+    r = CameraRenderer(terr, intr, sh, shadows=True, shadow_map_px=1024)
+    img, _ = r.render_radiance(T, 60.0)
+    r.release()
+    pts = visible_points_box_scene(intr, T)
+    ground = pts[:, 2] < 1e-6
+    rendered = (img < 0.5 * lit).ravel() & ground
+    truth = analytic_box_shadow(pts, s) & ground
+    assert truth.mean() > 0.03, "the test scene must actually contain shadow"
+    area_ratio = rendered.sum() / truth.sum()
+    shift_m = pts[rendered, :2].mean(axis=0) - pts[truth, :2].mean(axis=0)
+    print("low-sun shadow: area ratio", area_ratio, "centroid shift m", shift_m)
+    # Measured: 1.17 and 0.4 m (max-height casters, up to one stride coarser than the receivers:
+    # the 5 m box's walls widen a coarse caster); box-averaged casters two strides coarser with a
+    # one-texel normal offset gave 0.73 and 2.8 m toward the sun.
+    assert 0.9 < area_ratio < 1.25, area_ratio
+    assert np.linalg.norm(shift_m) < 0.8, shift_m
+
+
 def test_bright_marker_lands_on_the_pinhole_pixel():
     x0, y0 = 7.25, -10.5                               # on a fine-grid vertex, so the marker is symmetric
     terr = synthetic_terrain(LEVELS, lambda X, Y: 0.0 * X,
@@ -256,3 +287,30 @@ def test_pose_under_terrain_or_off_map_is_rejected(flat):
     with pytest.raises(RequestError) as e:
         cam.capture(0.0, [5000.0, 0.0, 10.0], q, 1)
     assert e.value.code == POSE_INVALID and "off the map" in str(e.value)
+
+
+def test_caster_heights_are_window_maxima_and_culling_keeps_every_caster():
+    """The coarse shadow-caster grid keeps each window's highest point, and the tiles that
+    keep_shadow_casters drops are below every receiver's sun ray."""
+    from sensor_server.render.terrain_gpu import TileSelection, box_prefilter, keep_shadow_casters, max_prefilter
+
+    rng = np.random.default_rng(1)
+    h = rng.normal(size=(33, 33)).astype(np.float32)
+    for stride in (2, 4, 8):
+        m = max_prefilter(h, stride)
+        mean = box_prefilter(h[..., None], stride)[..., 0]
+        assert m.shape == mean.shape
+        for i, r in enumerate(range(0, 33, stride)):
+            for j, c in enumerate(range(0, 33, stride)):
+                win = h[max(r - stride // 2, 0):r + stride // 2 + 1, max(c - stride // 2, 0):c + stride // 2 + 1]
+                assert m[i, j] == win.max()
+        assert np.all(m >= mean - 1e-6)
+
+    class Level:                                          # three 10 m tiles east of a receiver at the origin
+        aabb_m = np.array([[10.0, 20.0, -5.0, 5.0, 0.0, 1.0],      # low, just beside it: under the rays
+                           [100.0, 110.0, -5.0, 5.0, 0.0, 30.0],   # 30 m high 100 m away: casts
+                           [400.0, 410.0, -5.0, 5.0, 0.0, 30.0]])  # 30 m high 400 m away: under the rays
+    s = sun(90.0, 12.0)                                   # sun in the east, tan(12 deg) = 0.21
+    sel = TileSelection((np.arange(3),), (np.zeros(3, int),))
+    kept = keep_shadow_casters([Level], sel, s, np.array([[0.0, 0.0, 0.0]]), margin_m=0.0)
+    assert kept.tiles[0].tolist() == [1]

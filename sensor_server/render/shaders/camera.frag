@@ -49,17 +49,24 @@ float specular(vec3 n, vec3 s, vec3 v) {
     return u_spec_k * (u_spec_p + 8.0) / (8.0 * PI) * pow(max(dot(n, h), 0.0), u_spec_p) * mu0;
 }
 
+const float NORMAL_OFFSET_TEXELS = 0.0;
+const float DEPTH_BIAS_TEXELS = 1.0;
+const float SLOPE_BIAS_TEXELS = 2.0;
+
 float shadow_lit(vec3 n_geo) {
     if (u_use_shadow == 0) return 1.0;
     float c = clamp(dot(n_geo, u_to_sun), 0.0, 1.0);
     if (c <= 0.0) return 0.0;
     float tan_t = min(sqrt(max(1.0 - c * c, 0.0)) / max(c, 1e-3), 10.0);
-    // Normal offset plus slope-scaled depth bias, in metres: keeps lit slopes free of acne.
-    vec3 p = v_rel + n_geo * (1.0 * u_shadow_texel_m);
+    // Slope-scaled depth bias (metres along the light) keeps lit slopes free of acne. No normal
+    // offset: under a 12 deg sun, raising the receiver by d shortens a shadow by d / tan(12 deg)
+    // = 4.7 d, and a 1-texel offset put shadow edges metres toward the sun at 1200 m. A depth
+    // bias only lightens the strip next to the caster, where the ray is shorter than the bias.
+    vec3 p = v_rel + n_geo * (NORMAL_OFFSET_TEXELS * u_shadow_texel_m);
     vec4 lp = u_light_vp * vec4(p, 1.0);
     vec3 q = lp.xyz / lp.w * 0.5 + 0.5;
     if (q.x <= 0.0 || q.x >= 1.0 || q.y <= 0.0 || q.y >= 1.0) return 1.0;
-    float bias = u_shadow_texel_m * (1.0 + 2.0 * tan_t) / u_light_depth_m;
+    float bias = u_shadow_texel_m * (DEPTH_BIAS_TEXELS + SLOPE_BIAS_TEXELS * tan_t) / u_light_depth_m;
     q.xy *= u_shadow_uv_scale;
     // 4 bilinear-compared taps half a texel off centre: a 3 x 3 texel PCF footprint.
     float s = 0.0;

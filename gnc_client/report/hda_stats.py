@@ -9,6 +9,15 @@ are scored, and only those within ``radius_m`` of the site chosen in that cycle 
 "truly unsafe cells within 50 m of the chosen site"). Rates are pooled over cells, and also
 reported per altitude band when the run's events give the cycle's altitude, and per sensor
 (each sensor's own safety map over the cells it saw, before fusion), by altitude band too.
+
+Three more views of the fused map separate what limits it:
+
+* ``final_cycle``: each run's last HDA cycle only, the map of the last site decision;
+* ``lidar_assessed``: only cells with Lidar returns, the one sensor that measures slope (camera
+  and thermal cells elsewhere can flag blocks and roughness but never see a slope);
+* ``placement_corrected``: the truth mask moved by the navigation error at the cycle's time
+  (``trajectory.csv``): the map is placed with the navigation pose, so a 4 m navigation error
+  moves every hazard edge by 4 m against the truth, which is navigation's error, not detection's.
 """
 from __future__ import annotations
 
@@ -29,8 +38,13 @@ SENSOR_MAPS = {"fused": ("safety", "safety_valid"), "lidar": ("safety_lidar", "l
 
 
 def cycle_scores(npz: dict, radius_m: float, safety_min: float = DEFAULT_SAFETY_MIN,
-                 sensor: str = "fused") -> dict | None:
-    """Counts for one cycle, or None when it has no such safety map or no truth."""
+                 sensor: str = "fused", lidar_assessed: bool = False,
+                 nav_error_xy_m=None) -> dict | None:
+    """Counts for one cycle, or None when it has no such safety map or no truth.
+
+    ``lidar_assessed``: score only cells with Lidar data. ``nav_error_xy_m``: the navigation
+    error (estimate - truth) when the map was made; the truth mask is moved by it first.
+    """
     if sensor not in SENSOR_MAPS:
         raise ValueError(f"cycle_scores: sensor must be one of {sorted(SENSOR_MAPS)}, got {sensor!r}")
     key, valid_key = SENSOR_MAPS[sensor]
@@ -43,8 +57,19 @@ def cycle_scores(npz: dict, radius_m: float, safety_min: float = DEFAULT_SAFETY_
     valid = np.isfinite(safety)
     if valid_key in npz:
         valid &= np.asarray(npz[valid_key], bool)
+    if lidar_assessed:
+        if "lidar_valid" not in npz:
+            return None
+        valid &= np.asarray(npz["lidar_valid"], bool)
     ny, nx = safety.shape
     cell = float(npz["cell_m"])
+    if nav_error_xy_m is not None:
+        from scipy.ndimage import shift
+
+        e = np.asarray(nav_error_xy_m, float).reshape(2)
+        # a hazard truly at x appears in the map at x + e (rows run north with y)
+        moved = shift(truth.astype(np.uint8), (e[1] / cell, e[0] / cell), order=0, mode="constant", cval=0)
+        truth = moved.astype(bool)
     x0, y0 = (float(v) for v in np.asarray(npz["origin_m"])[:2])
     xs = x0 + (np.arange(nx) + 0.5) * cell
     ys = y0 + (np.arange(ny) + 0.5) * cell
@@ -80,20 +105,57 @@ def _altitudes(run_dir: Path) -> list[float]:
     return out
 
 
+def _nav_error_fn(run_dir: Path):
+    """t_s -> horizontal navigation error (estimate - truth) from trajectory.csv, or None."""
+    path = run_dir / "trajectory.csv"
+    if not path.exists():
+        return None
+    import csv
+
+    with path.open(newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    try:
+        t = np.array([float(r["t_s"]) for r in rows])
+        e = np.array([[float(r["est_x_m"]) - float(r["x_m"]), float(r["est_y_m"]) - float(r["y_m"])] for r in rows])
+    except (KeyError, ValueError):
+        return None
+    if len(t) == 0:
+        return None
+    return lambda ts: np.array([np.interp(ts, t, e[:, 0]), np.interp(ts, t, e[:, 1])])
+
+
 def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 1e9)) -> dict:
     rows: dict[str, list[dict]] = {name: [] for name in SENSOR_MAPS}
+    views: dict[str, list[dict]] = {"final_cycle": [], "lidar_assessed": [], "placement_corrected": [],
+                                    "lidar_assessed_placement_corrected": []}
     for run in map(Path, run_dirs):
         alts = _altitudes(run)
-        for k, path in enumerate(sorted((run / "hazard").glob("hda_*.npz"))):
+        nav_error = _nav_error_fn(run)
+        paths = sorted((run / "hazard").glob("hda_*.npz"))
+        for k, path in enumerate(paths):
             with np.load(path) as f:
                 npz = {key: f[key] for key in f.files}
+            alt = alts[k] if k < len(alts) else math.nan
             for name in SENSOR_MAPS:
                 sc = cycle_scores(npz, radius_m, sensor=name)
                 if sc is None:
                     continue
-                sc["altitude_m"] = alts[k] if k < len(alts) else math.nan
+                sc["altitude_m"] = alt
                 sc["run"] = run.name
                 rows[name].append(sc)
+                if name == "fused" and k == len(paths) - 1:
+                    views["final_cycle"].append(sc)
+            err = nav_error(float(np.asarray(npz.get("t_s", math.nan)))) if nav_error else None
+            for view, kw in (("lidar_assessed", {"lidar_assessed": True}),
+                             ("placement_corrected", {"nav_error_xy_m": err}),
+                             ("lidar_assessed_placement_corrected", {"lidar_assessed": True, "nav_error_xy_m": err})):
+                if "nav_error_xy_m" in kw and err is None:
+                    continue
+                sc = cycle_scores(npz, radius_m, **kw)
+                if sc is not None:
+                    sc["altitude_m"] = alt
+                    sc["run"] = run.name
+                    views[view].append(sc)
 
     def pooled(rs):
         tp, fn = sum(r["tp"] for r in rs), sum(r["fn"] for r in rs)
@@ -113,6 +175,7 @@ def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 
     out["by_altitude_m"] = by_altitude(fused)
     out["by_sensor"] = {name: {**pooled(rs), "by_altitude_m": by_altitude(rs)}
                         for name, rs in rows.items() if name != "fused"}
+    out["views"] = {name: {**pooled(rs), "by_altitude_m": by_altitude(rs)} for name, rs in views.items()}
     return out
 
 

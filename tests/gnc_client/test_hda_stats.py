@@ -52,3 +52,33 @@ def test_counts_and_rates(tmp_path):
         near = cycle_scores({k: f[k] for k in f.files}, radius_m=1.0)
     assert near["tp"] + near["fn"] == 0 and near["fp"] == 1  # only the cell centred 0.7 m away
     assert main([str(tmp_path / "nothing-here")]) == 2
+
+
+def test_views_final_cycle_lidar_cells_and_navigation_placement(tmp_path):
+    """The final-cycle, Lidar-assessed and placement-corrected views count what they say."""
+    run = tmp_path / "run"
+    (run / "hazard").mkdir(parents=True)
+    synthetic_cycle(run / "hazard" / "hda_000.npz")
+    # second cycle: the map was made 2 m east of the truth (navigation error +2 m in x), so the
+    # map's flags on row 0, columns 2..5 sit on truth cells 0..3
+    safety = np.full((10, 10), 0.9)
+    safety[0, 2:6] = 0.2
+    truth = np.zeros((10, 10), np.uint8)
+    truth[0, :4] = 1
+    np.savez(run / "hazard" / "hda_001.npz", safety=safety, safety_valid=np.ones((10, 10), bool), truth_hazard=truth,
+             cell_m=np.asarray(1.0), origin_m=np.array([0.0, 0.0]), chosen_target_m=np.array([5.0, 5.0, 0.0]),
+             t_s=np.asarray(10.0), lidar_valid=np.ones((10, 10), bool), safety_lidar=safety)
+    (run / "trajectory.csv").write_text("t_s,x_m,y_m,est_x_m,est_y_m\n0.0,0,0,2.0,0\n20.0,0,0,2.0,0\n")
+    st = hda_statistics([run], radius_m=50.0)
+    v = st["views"]
+    assert v["final_cycle"]["cycles"] == 1
+    assert v["final_cycle"]["detection_rate"] == 0.5              # as placed: cells 2, 3 of 0..3
+    assert v["placement_corrected"]["cycles"] == 2
+    with np.load(run / "hazard" / "hda_001.npz") as f:
+        moved = cycle_scores({k: f[k] for k in f.files}, 50.0, nav_error_xy_m=[2.0, 0.0])
+    assert (moved["tp"], moved["fn"], moved["fp"]) == (4, 0, 0)
+    # Lidar-assessed: the first cycle's Lidar saw only the top half (50 cells)
+    with np.load(run / "hazard" / "hda_000.npz") as f:
+        lid = cycle_scores({k: f[k] for k in f.files}, 50.0, lidar_assessed=True)
+    assert lid["tp"] + lid["fn"] + lid["fp"] + lid["tn"] == 50
+    assert v["lidar_assessed"]["cycles"] == 2

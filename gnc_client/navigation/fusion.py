@@ -787,17 +787,21 @@ class TerrainRelativeNavigator:
         T_sb = np.eye(4)
         T_sb[:3, :3], T_sb[:3, 3] = self.state.R_scene_body, self.state.position_m
         sig = float(np.sqrt(np.max(np.linalg.eigvalsh(self.state.position_covariance[:2, :2]))))
-        att = float(np.sqrt(np.max(np.linalg.eigvalsh(self.state.attitude_covariance[:2, :2]))))
-        fix = localise(image, cam.intrinsics, T_sc, T_sb, orbital_map, sig, ground_height_m,
-                       attitude_sigma_rad=att, **localise_kw)
+        # the attitude error enters through H (fix.J_attitude), not as extra noise: taken as
+        # noise, the fixes' dependence on the attitude was lost and the filter's attitude became
+        # over-confident (9-dof NEES above its band for 57-65 % of three default landings)
+        fix = localise(image, cam.intrinsics, T_sc, T_sb, orbital_map, sig, ground_height_m, **localise_kw)
         if not fix.ok:
             self._event(t_s, "dropout", "map_relative", fix.reason)
             return fix
-        self.position_fix(t_s, fix.position_xy_m, fix.covariance_xy * covariance_inflation)
+        self.position_fix(t_s, fix.position_xy_m, fix.covariance_xy * covariance_inflation, fix.J_attitude)
         return fix
 
-    def position_fix(self, t_s: float, position_xy_m, covariance_xy) -> E.UpdateReport | None:
-        """Absolute horizontal position (map-relative localisation) with its 2x2 covariance."""
+    def position_fix(self, t_s: float, position_xy_m, covariance_xy, J_attitude=None) -> E.UpdateReport | None:
+        """Absolute horizontal position (map-relative localisation) with its 2x2 covariance.
+
+        ``J_attitude`` (2x3, optional): how the fix answers an attitude error (``MapFix.J_attitude``).
+        """
         xy = np.asarray(position_xy_m, float).reshape(2)
         R = np.asarray(covariance_xy, float).reshape(2, 2)
         if not (np.all(np.isfinite(xy)) and np.all(np.isfinite(R))):
@@ -805,6 +809,8 @@ class TerrainRelativeNavigator:
             return None
         self._advance_to(t_s)
         h, H = M.horizontal_position_model(self.state.position_m)
+        if J_attitude is not None:
+            H[:, 6:9] = np.asarray(J_attitude, float).reshape(2, 3)
         self.state, rep = E.observe_robot(self.state, "position_fix", xy - h, H, R, self.config.filter.gate_probability)
         self.reports.append(rep)
         if rep.n_accepted == 0:

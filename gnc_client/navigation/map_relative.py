@@ -187,6 +187,10 @@ class MapFix:
     peak_ncc: float
     second_peak_ncc: float
     reason: str = ""
+    # d(fix) / d(dtheta), 2x3, for a global attitude error R_true = Exp(dtheta) R_est: the
+    # estimate projects the image along rotated rays, so an attitude error reads as a position
+    # offset of about range x dtheta (17 m per degree at 1000 m)
+    J_attitude: np.ndarray | None = None
 
 
 def _bandpass(img: np.ndarray, sigma_small: float = 0.8, sigma_large: float = 6.0) -> np.ndarray:
@@ -287,7 +291,28 @@ def localise(image: np.ndarray, intr: CameraIntrinsics, T_scene_camera: np.ndarr
     offset = np.array([off_c * omap.cell_m, -off_r * omap.cell_m])
     J = np.diag([omap.cell_m, -omap.cell_m])             # (col, row) cells -> (x, y) metres
     cov = J @ cov_cr @ J.T + np.eye(2) * (float(T_sc[2, 3] - ground_height_m) * attitude_sigma_rad) ** 2
-    return MapFix(True, body_xy + offset, cov, offset, float(peak), second)
+    rc, cc = rows[len(rows) // 2], cols[len(cols) // 2]
+    gx, gy = omap.xy_of(rc, cc)
+    gz = float(np.asarray(omap.dem_m)[rc, cc]) if omap.dem_m is not None else float(ground_height_m)
+    J_att = fix_attitude_jacobian(T_sc[:3, 3], np.array([float(gx), float(gy), gz]))
+    return MapFix(True, body_xy + offset, cov, offset, float(peak), second, J_attitude=J_att)
+
+
+def fix_attitude_jacobian(camera_m: np.ndarray, ground_m: np.ndarray) -> np.ndarray:
+    """2x3 ``d(fix_xy) / d(dtheta)`` for the ray from the camera to the template centre.
+
+    The true ray of a pixel is ``d + dtheta x d``; its ground point on the plane through
+    ``ground_m`` moves by ``s (I - d e_z^T / d_z) (dtheta x d)`` (``s`` the range), and the matcher
+    reports that move as the position offset.
+    """
+    v = np.asarray(ground_m, float) - np.asarray(camera_m, float)
+    s = float(np.linalg.norm(v))
+    d = v / s
+    if abs(d[2]) < 1e-6:
+        return np.zeros((2, 3))
+    P = np.eye(3) - np.outer(d, [0.0, 0.0, 1.0]) / d[2]
+    skew_d = np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
+    return (s * P @ (-skew_d))[:2]
 
 
 def _fit_peak(ncc: np.ndarray, pr: int, pc: int, peak: float, min_sigma_cells: float, max_sigma_cells: float,

@@ -159,3 +159,33 @@ def test_a_ridge_gives_a_fix_across_it_only():
     assert abs(abs(V[:, 0] @ across) - 1.0) < 0.05         # short across it
     err = fix.position_xy_m - p_true[:2]
     assert abs(err @ across) < 2.0                         # right across the ridge, to half a cell
+
+
+def test_attitude_error_moves_the_fix_as_its_jacobian_says(site):
+    """An attitude error alone (R_true = Exp(dtheta) R_est) shifts the fix by J_attitude dtheta,
+    checked on rendered imagery, and against a finite difference of the ray geometry."""
+    from gnc_client.navigation.geometry import so3_exp
+
+    omap, hi_desc, rng = site
+    intr = M.CameraIntrinsics.from_fov(512, 512, np.radians(40))
+    from scipy.spatial.transform import Rotation
+    R_true = Rotation.from_rotvec([np.radians(15), 0, 0]).as_matrix() @ S.nadir_attitude(0.3)
+    c = np.array([37.0, -52.0, 500.0])
+    img = S.render_nadir(hi_desc, CELL_HI, X0, Y0, intr, transform(R_true, c))
+    dtheta = np.array([0.008, -0.006, 0.003])              # ~5 mrad: ~3 m on the ground
+    R_est = so3_exp(-dtheta) @ R_true
+    fix = MR.localise(img, intr, transform(R_est, c), transform(R_est, c), omap, sigma_xy_m=10.0)
+    assert fix.ok, fix.reason
+    predicted = fix.J_attitude @ dtheta
+    assert np.linalg.norm(predicted) > 2.0                 # the effect is real, not a rounding
+    assert np.linalg.norm(fix.offset_m - predicted) < 1.0, (fix.offset_m, predicted)
+    # the Jacobian itself against a finite difference of the ray's ground point
+    g = np.array([80.0, 40.0, 3.0])
+    J = MR.fix_attitude_jacobian(c, g)
+    d0 = (g - c) / np.linalg.norm(g - c)
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-6
+        d = so3_exp(e) @ d0
+        hit = c + d * (g[2] - c[2]) / d[2]
+        np.testing.assert_allclose((hit - g)[:2] / 1e-6, J[:, k], rtol=1e-4, atol=1e-3)

@@ -129,18 +129,24 @@ def visible_points_box_scene(intr, T):
     return pts
 
 
+def render_lit_and_shadowed(terr, intr, shading, T, clearance_m, shadow_map_px):
+    """(image with cast shadows, the same without them): a pixel in shadow is under half the lit one."""
+    lit_r = CameraRenderer(terr, intr, shading, shadows=False)
+    lit, _ = lit_r.render_radiance(T, clearance_m)
+    lit_r.release()
+    r = CameraRenderer(terr, intr, shading, shadows=True, shadow_map_px=shadow_map_px)
+    img, _ = r.render_radiance(T, clearance_m)
+    r.release()
+    return img, lit
+
+
 def test_shadow_mask_matches_analytic_box_shadow():
     terr = synthetic_terrain(LEVELS, box_height, albedo_fn=lambda X, Y: 0.8 + 0.0 * X)
     intr = CameraIntrinsics.from_fov(128, 128, 45.0)
     s = sun(300.0, 20.0)                     # sun in the north-west: shadows to the south-east
     sh = OpticalShading(tuple(s), 14.9, 0.01, detail=False)
     T = pose(tilt(NADIR, [0, 1, 0], -8.0), [8.0, -6.0, 45.0])
-    lit_r = CameraRenderer(terr, intr, sh, shadows=False)
-    lit, _ = lit_r.render_radiance(T, 45.0)
-    lit_r.release()
-    r = CameraRenderer(terr, intr, sh, shadows=True, shadow_map_px=2048)
-    img, _ = r.render_radiance(T, 45.0)
-    r.release()
+    img, lit = render_lit_and_shadowed(terr, intr, sh, T, 45.0, shadow_map_px=2048)
     rendered = (img < 0.5 * lit).ravel()
     truth = analytic_box_shadow(visible_points_box_scene(intr, T), s)
     tm = truth.reshape(intr.height_px, intr.width_px)
@@ -163,12 +169,7 @@ def test_low_sun_shadow_has_the_analytic_length_and_place():
     s = sun(300.0, 12.0)                     # shadow 23.5 m long toward the south-east
     sh = OpticalShading(tuple(s), 14.9, 0.01, detail=False)
     T = pose(NADIR, [20.0, -12.0, 60.0])
-    lit_r = CameraRenderer(terr, intr, sh, shadows=False)
-    lit, _ = lit_r.render_radiance(T, 60.0)
-    lit_r.release()
-    r = CameraRenderer(terr, intr, sh, shadows=True, shadow_map_px=1024)
-    img, _ = r.render_radiance(T, 60.0)
-    r.release()
+    img, lit = render_lit_and_shadowed(terr, intr, sh, T, 60.0, shadow_map_px=1024)
     pts = visible_points_box_scene(intr, T)
     ground = pts[:, 2] < 1e-6
     rendered = (img < 0.5 * lit).ravel() & ground

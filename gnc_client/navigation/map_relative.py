@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from .features import to_uint8
+from .geometry import skew
 from .models import CameraIntrinsics
 
 
@@ -235,11 +236,6 @@ def project_to_map_grid(image: np.ndarray, intr: CameraIntrinsics, T_scene_camer
     return patch, valid
 
 
-def _parabola(vm: float, v0: float, vp: float) -> float:
-    den = vm - 2 * v0 + vp
-    return 0.0 if abs(den) < 1e-12 else float(np.clip(0.5 * (vm - vp) / den, -0.5, 0.5))
-
-
 def localise(image: np.ndarray, intr: CameraIntrinsics, T_scene_camera: np.ndarray, T_scene_body: np.ndarray,
              omap: OrbitalMap, sigma_xy_m: float, ground_height_m: float = 0.0, n_sigma: float = 3.0,
              min_ncc: float = 0.3, min_peak_ratio: float = 1.15, min_sigma_cells: float = 0.3,
@@ -311,8 +307,7 @@ def fix_attitude_jacobian(camera_m: np.ndarray, ground_m: np.ndarray) -> np.ndar
     if abs(d[2]) < 1e-6:
         return np.zeros((2, 3))
     P = np.eye(3) - np.outer(d, [0.0, 0.0, 1.0]) / d[2]
-    skew_d = np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
-    return (s * P @ (-skew_d))[:2]
+    return (s * P @ (-skew(d)))[:2]
 
 
 def _fit_peak(ncc: np.ndarray, pr: int, pc: int, peak: float, min_sigma_cells: float, max_sigma_cells: float,

@@ -318,18 +318,6 @@ def box_prefilter(a: np.ndarray, stride: int) -> np.ndarray:
     return out.astype(np.float32)
 
 
-def grid_normals(h: np.ndarray, spacing_m: float) -> np.ndarray:
-    """(m, m, 2) x and y components of unit up-normals by central differences (one-sided at the border)."""
-    m = h.shape[0]
-    i = np.arange(m)
-    lo, hi = np.maximum(i - 1, 0), np.minimum(i + 1, m - 1)
-    span = (hi - lo).astype(np.float64) * spacing_m
-    dzdx = (h[:, hi].astype(np.float64) - h[:, lo]) / span[None, :]
-    dzdy = (h[hi, :].astype(np.float64) - h[lo, :]) / span[:, None]
-    inv = 1.0 / np.sqrt(dzdx**2 + dzdy**2 + 1.0)
-    return np.stack([-dzdx * inv, -dzdy * inv], -1)
-
-
 def max_prefilter(h: np.ndarray, stride: int) -> np.ndarray:
     """Max of an (n, n) grid over the same windows as :func:`box_prefilter` (shadow-caster heights)."""
     from scipy.ndimage import maximum_filter1d
@@ -341,13 +329,13 @@ def max_prefilter(h: np.ndarray, stride: int) -> np.ndarray:
     return np.ascontiguousarray(out[::stride, ::stride])
 
 
-def pack_layers(layers: np.ndarray, spacing_m: float, caster_height_m: np.ndarray | None = None) -> np.ndarray:
+def pack_layers(layers: np.ndarray, caster_height_m: np.ndarray | None = None) -> np.ndarray:
     """(m, m, 4) float layers -> (m, m, 4) uint32 texels read by terrain.vert with one texelFetch.
 
     x: height_m (float32 bits); y: shadow-caster height_m (float32 bits: the max over the
     prefilter window, so that a coarse caster keeps its crests and its shadow its length; the
     height itself at stride 1); z: albedo / 2 and ice fraction (packUnorm2x16; albedo up to 2);
-    w: aux (float32 bits). ``spacing_m`` is kept for the callers' symmetry with the grids.
+    w: aux (float32 bits).
     """
     out = np.empty(layers.shape, dtype=np.uint32)
     out[..., 0] = np.ascontiguousarray(layers[..., 0], dtype=np.float32).view(np.uint32)
@@ -360,20 +348,18 @@ def pack_layers(layers: np.ndarray, spacing_m: float, caster_height_m: np.ndarra
     return out
 
 
-def layer_atlas(layers: np.ndarray, max_stride_log2: int, spacing_m: float = 1.0
-                ) -> tuple[np.ndarray, list[tuple[int, int]]]:
+def layer_atlas(layers: np.ndarray, max_stride_log2: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """The (H, W, 4) uint32 atlas: full grid at (0, 0), prefiltered stride-2^k grids side by side below it."""
     n = layers.shape[0]
     grids = [box_prefilter(layers, 1 << k) for k in range(1, max_stride_log2 + 1)]
     width = max(n, sum(g.shape[1] for g in grids))
     height = n + (grids[0].shape[0] if grids else 0)
     atlas = np.zeros((height, width, layers.shape[2]), dtype=np.uint32)
-    atlas[:n, :n] = pack_layers(layers, spacing_m)
+    atlas[:n, :n] = pack_layers(layers)
     offsets = [(0, 0)]
     x = 0
     for k, g in enumerate(grids, start=1):
-        atlas[n:n + g.shape[0], x:x + g.shape[1]] = pack_layers(g, spacing_m * (1 << k),
-                                                                max_prefilter(layers[..., 0], 1 << k))
+        atlas[n:n + g.shape[0], x:x + g.shape[1]] = pack_layers(g, max_prefilter(layers[..., 0], 1 << k))
         offsets.append((x, n))
         x += g.shape[1]
     return atlas, offsets
@@ -408,7 +394,7 @@ class TerrainGPU:
         self._atlas_offsets = []
         for lev, hole in zip(levels, level_holes(levels)):
             lt, idx = build_level_tiles(lev, hole, tile_cells)
-            atlas, offsets = layer_atlas(level_layers(lev, aux), lt.max_stride_log2, lt.spacing_m)
+            atlas, offsets = layer_atlas(level_layers(lev, aux), lt.max_stride_log2)
             self._atlas_offsets.append(np.array(offsets + [(0, 0)] * (8 - len(offsets)), dtype=np.int32))
             tex = ctx.texture((atlas.shape[1], atlas.shape[0]), 4, data=np.ascontiguousarray(atlas).tobytes(),
                               dtype="u4")

@@ -28,23 +28,33 @@ Terminal phase (the paper's Terminal Gate)
 ------------------------------------------
 Below ``terminal_gate_altitude_m`` above the target, or once the plan has
 ended (a plan should end at rest at the gate, :func:`terminal_gate_point_m`),
-the vertical channel
-drops the plan and tracks a vertical speed of
+the vertical channel drops the plan and tracks a vertical speed of
 ``-terminal_descent_speed_m_per_s`` (gain ``terminal_velocity_gain_per_s``)
 down to touchdown; the horizontal channel holds over the target at rest
-(where a good plan ends anyway; a bad late plan is not followed), with its position
-loop's speed limited to ``terminal_horizontal_speed_max_m_per_s`` instead of
-``feedback_speed_max_m_per_s`` (a navigation fix that moves the estimate by
-several metres late in the descent must not make the lander touch down
-sliding sideways: the scene's touchdown limit is 0.5 m/s and the default
-terminal limit is half of it), and its demand is
-limited to ``terminal_tilt_max_deg`` from the vertical, keeping the
-vertical part whole. A lander still sliding faster than that limit descends
-more slowly, down to a hover at twice the limit, until the slide is killed
-(:func:`terminal_descent_fraction`). (In a weak field such as Enceladus' 0.11 m/s^2 a
-horizontal correction of a few cm/s^2 is already a large tilt, and a
-rate-limited attitude loop chasing it goes unstable.) Below
-``cutoff_altitude_m`` (default 0: powered all the way down) the engine is
+(where a good plan ends anyway; a bad late plan is not followed).
+
+The descent speed is scaled by :func:`terminal_descent_fraction`: the full
+speed while the lander is within ``terminal_hold_radius_m`` of the target
+and slower than ``terminal_horizontal_speed_max_m_per_s``, falling to a
+hover at twice either. Near the target the position loop's speed is capped
+at ``terminal_horizontal_speed_max_m_per_s`` (a navigation fix that moves
+the estimate by a few metres late in the descent must not make the lander
+touch down sliding sideways: the scene's touchdown limit is 0.5 m/s and
+the default terminal limit is half of it), and the thrust at
+``terminal_tilt_max_deg`` from the vertical, keeping the vertical part
+whole. (In a weak field such as Enceladus' 0.11 m/s^2 a horizontal
+correction of a few cm/s^2 is already a large tilt.)
+
+A lander that reaches the gate far off or sliding (a late retarget whose
+plan it could not follow: campaign runs that reached the gate at 1.7 m/s
+slid 40-55 m away with the near-target limits, 0.04 m/s^2 of authority)
+hovers and *diverts*: while it hovers the position loop's speed cap grows
+with the distance to ``terminal_divert_speed_max_m_per_s``, and the
+horizontal authority to ``terminal_divert_accel_max_m_per_s2`` within
+``terminal_divert_tilt_max_deg``. Hovering costs ~0.05 kg/s on Enceladus, so
+a minute of divert is cheap next to landing off the safe site.
+
+Below ``cutoff_altitude_m`` (default 0: powered all the way down) the engine is
 shut and the lander falls freely, as in the paper's TG-to-TD phase. The
 terminal phase latches in :class:`Controller` so noise on the altitude
 cannot flip it back.
@@ -72,6 +82,7 @@ __all__ = [
     "limit_tilt_N",
     "replan_due",
     "terminal_descent_fraction",
+    "terminal_divert_limits",
     "terminal_gate_point_m",
 ]
 
@@ -197,6 +208,10 @@ class ControllerParams:
     terminal_velocity_gain_per_s: float = 1.0
     terminal_tilt_max_deg: float = 20.0
     terminal_horizontal_speed_max_m_per_s: float = 0.25
+    terminal_hold_radius_m: float = 2.0
+    terminal_divert_speed_max_m_per_s: float = 1.0
+    terminal_divert_accel_max_m_per_s2: float = 0.08
+    terminal_divert_tilt_max_deg: float = 40.0
     cutoff_altitude_m: float = 0.0
 
     def __post_init__(self) -> None:
@@ -204,11 +219,17 @@ class ControllerParams:
         for name in ("natural_frequency_rad_per_s", "damping_ratio", "feedback_speed_max_m_per_s",
                      "feedback_accel_max_m_per_s2", "feedback_vertical_accel_max_m_per_s2",
                      "terminal_descent_speed_m_per_s",
-                     "terminal_velocity_gain_per_s", "terminal_horizontal_speed_max_m_per_s"):
+                     "terminal_velocity_gain_per_s", "terminal_horizontal_speed_max_m_per_s",
+                     "terminal_hold_radius_m", "terminal_divert_speed_max_m_per_s",
+                     "terminal_divert_accel_max_m_per_s2"):
             if not _finite(o, name, getattr(self, name)) > 0:
                 raise ValueError(f"{o}.{name} must be > 0, got {getattr(self, name)!r}")
         if not 0.0 <= _finite(o, "terminal_tilt_max_deg", self.terminal_tilt_max_deg) < 90.0:
             raise ValueError(f"{o}.terminal_tilt_max_deg must be in [0, 90), got {self.terminal_tilt_max_deg!r}")
+        if not self.terminal_tilt_max_deg <= _finite(o, "terminal_divert_tilt_max_deg",
+                                                     self.terminal_divert_tilt_max_deg) < 90.0:
+            raise ValueError(f"{o}.terminal_divert_tilt_max_deg must be in [terminal_tilt_max_deg "
+                             f"({self.terminal_tilt_max_deg}), 90), got {self.terminal_divert_tilt_max_deg!r}")
         if not 0.0 < _finite(o, "pointing_cone_deg", self.pointing_cone_deg) <= 180.0:
             raise ValueError(f"{o}.pointing_cone_deg must be in (0, 180], got {self.pointing_cone_deg!r}")
         if not _finite(o, "terminal_gate_altitude_m", self.terminal_gate_altitude_m) >= 0:
@@ -283,7 +304,8 @@ def _saturate(x: np.ndarray, limit: float) -> np.ndarray:
 
 
 def feedback_acceleration_m_per_s2(position_error_m, velocity_error_m_per_s, params: ControllerParams,
-                                   speed_max_m_per_s: float | None = None) -> np.ndarray:
+                                   speed_max_m_per_s: float | None = None,
+                                   accel_max_m_per_s2: float | None = None) -> np.ndarray:
     """PD feedback as a saturated cascade: Kd (v_err + sat(Kp/Kd p_err, v_max)), then the
     horizontal part saturated at ``feedback_accel_max_m_per_s2`` and the vertical part clipped
     at ``feedback_vertical_accel_max_m_per_s2``.
@@ -295,14 +317,16 @@ def feedback_acceleration_m_per_s2(position_error_m, velocity_error_m_per_s, par
     behind a braking plan must be able to use the engine's reserve to catch up (with the
     horizontal limit alone it could add only 0.05 m/s^2, and a late brake then became an
     infeasible re-plan). ``speed_max_m_per_s`` overrides ``feedback_speed_max_m_per_s``
-    (the terminal phase's tighter limit).
+    and ``accel_max_m_per_s2`` the horizontal ``feedback_accel_max_m_per_s2`` (the
+    terminal phase's limits).
     """
     kp, kd = params.position_gain_per_s2, params.velocity_gain_per_s
     v_max = params.feedback_speed_max_m_per_s if speed_max_m_per_s is None else speed_max_m_per_s
     v_corr = _saturate((kp / kd) * np.asarray(position_error_m, dtype=float), v_max)
     a = kd * (np.asarray(velocity_error_m_per_s, dtype=float) + v_corr)
     lim_z = params.feedback_vertical_accel_max_m_per_s2
-    return np.concatenate([_saturate(a[:2], params.feedback_accel_max_m_per_s2), np.clip(a[2:], -lim_z, lim_z)])
+    a_max = params.feedback_accel_max_m_per_s2 if accel_max_m_per_s2 is None else accel_max_m_per_s2
+    return np.concatenate([_saturate(a[:2], a_max), np.clip(a[2:], -lim_z, lim_z)])
 
 
 def terminal_gate_point_m(target_m, params: ControllerParams) -> np.ndarray:
@@ -333,18 +357,42 @@ def limit_tilt_N(thrust_scene_N, tilt_max_deg: float, vertical_floor_N: float = 
     return T
 
 
-def terminal_descent_fraction(velocity_m_per_s, params: ControllerParams) -> float:
+def terminal_descent_fraction(velocity_m_per_s, params: ControllerParams, offset_m=None) -> float:
     """Share of the terminal descent speed to fly: 1 while the horizontal speed is at most
-    ``terminal_horizontal_speed_max_m_per_s``, falling linearly to 0 (hover) at twice that.
+    ``terminal_horizontal_speed_max_m_per_s`` and the horizontal distance to the target
+    (``offset_m``, target minus position; none given: 0) at most ``terminal_hold_radius_m``,
+    falling linearly to 0 (hover) at twice either.
 
-    A lander that reaches the gate still sliding (a late re-plan, a retarget low down) hovers
-    and kills the slide before it goes down: its tilt-limited horizontal authority is a few
-    cm/s^2, too little to stop 1 m/s in the 20 s a 0.8 m/s descent from 15 m takes, and
-    hovering costs ~0.05 kg/s on Enceladus.
+    A lander that reaches the gate still sliding or off the target (a late re-plan, a
+    retarget low down) hovers, kills the slide and diverts back before it goes down.
     """
     v = np.asarray(velocity_m_per_s, dtype=float)
     lo = params.terminal_horizontal_speed_max_m_per_s
-    return float(np.clip((2.0 * lo - math.hypot(v[0], v[1])) / lo, 0.0, 1.0))
+    f_speed = (2.0 * lo - math.hypot(v[0], v[1])) / lo
+    f_place = 1.0
+    if offset_m is not None:
+        d = np.asarray(offset_m, dtype=float)
+        r = params.terminal_hold_radius_m
+        f_place = (2.0 * r - math.hypot(d[0], d[1])) / r
+    return float(np.clip(min(f_speed, f_place), 0.0, 1.0))
+
+
+def terminal_divert_limits(descent_fraction: float, params: ControllerParams,
+                           offset_m) -> tuple[float, float, float]:
+    """(speed cap, horizontal acceleration limit, tilt limit in degrees) of the terminal
+    horizontal loop: the near-target limits while descending at full speed, the divert
+    limits while hovering, linear in between. The speed cap also falls with the distance
+    (the position loop's own approach speed) so a divert arrives slow enough to descend."""
+    h = 1.0 - float(np.clip(descent_fraction, 0.0, 1.0))
+    d = float(np.hypot(*np.asarray(offset_m, dtype=float)[:2]))
+    lo = params.terminal_horizontal_speed_max_m_per_s
+    far = min(params.terminal_divert_speed_max_m_per_s,
+              max(lo, params.position_gain_per_s2 / params.velocity_gain_per_s * (d - params.terminal_hold_radius_m)))
+    speed = lo + h * max(far - lo, 0.0)
+    accel = params.feedback_accel_max_m_per_s2 + h * max(
+        params.terminal_divert_accel_max_m_per_s2 - params.feedback_accel_max_m_per_s2, 0.0)
+    tilt = params.terminal_tilt_max_deg + h * (params.terminal_divert_tilt_max_deg - params.terminal_tilt_max_deg)
+    return speed, accel, tilt
 
 
 def control_command(t_s: float, position_m, velocity_m_per_s, mass_kg: float, reference: ReferenceTrajectory,
@@ -365,26 +413,27 @@ def control_command(t_s: float, position_m, velocity_m_per_s, mass_kg: float, re
     if altitude <= params.cutoff_altitude_m and params.cutoff_altitude_m > 0.0:
         return ControlCommand(np.zeros(3), False, "cutoff")
     p_ref, v_ref, a_ref, _ = reference.sample(t_s)
-    phase = "track"
-    speed_max = params.feedback_speed_max_m_per_s
-    if terminal or altitude < params.terminal_gate_altitude_m or t_s >= reference.end_t_s:
+    if not (terminal or altitude < params.terminal_gate_altitude_m or t_s >= reference.end_t_s):
+        a_des = a_ref + feedback_acceleration_m_per_s2(p_ref - r, v_ref - v, params)
+        thrust = float(mass_kg) * (a_des - non_thrust_acceleration_m_per_s2(r, v, gravity))
+        phase = "track"
+    else:
         phase = "terminal"
-        speed_max = min(speed_max, params.terminal_horizontal_speed_max_m_per_s)
         # Horizontal: hold over the target, at rest. A good plan ends there anyway; a bad one
         # (a late re-plan that found only a long, drifting solution) must not be followed
         # down-range at metres per second.
+        offset = target - r
+        fraction = terminal_descent_fraction(v, params, offset)
+        speed_max, accel_max, tilt_max = terminal_divert_limits(fraction, params, offset)
         p_ref = np.array([target[0], target[1], p_ref[2]])
         v_ref = np.array([0.0, 0.0, v_ref[2]])
-        a_ref = np.array([0.0, 0.0, a_ref[2]])
-    a_des = a_ref + feedback_acceleration_m_per_s2(p_ref - r, v_ref - v, params, speed_max)
-    if phase == "terminal":
+        a_des = feedback_acceleration_m_per_s2(p_ref - r, v_ref - v, params, speed_max, accel_max)
         # Vertical: a constant, slow descent.
         a_des[2] = params.terminal_velocity_gain_per_s * (
-            -params.terminal_descent_speed_m_per_s * terminal_descent_fraction(v, params) - v[2])
-    thrust = float(mass_kg) * (a_des - non_thrust_acceleration_m_per_s2(r, v, gravity))
-    if phase == "terminal":
-        floor = vehicle.thrust_min_N * math.cos(math.radians(params.terminal_tilt_max_deg))
-        thrust = limit_tilt_N(thrust, params.terminal_tilt_max_deg, floor)
+            -params.terminal_descent_speed_m_per_s * fraction - v[2])
+        thrust = float(mass_kg) * (a_des - non_thrust_acceleration_m_per_s2(r, v, gravity))
+        floor = vehicle.thrust_min_N * math.cos(math.radians(tilt_max))
+        thrust = limit_tilt_N(thrust, tilt_max, floor)
     if thrust_axis_scene is not None:
         # Push only as hard as the present thrust axis serves the request, so a
         # slewing lander does not fire at full throttle in the wrong direction.

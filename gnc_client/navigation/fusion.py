@@ -122,6 +122,16 @@ class NavigatorConfig:
     min_parallax_rad: float = 0.02           # first-to-last ray angle before triangulating
     max_relative_depth_sigma: float = 0.05   # delayed start waits until sigma_range / range is below
     triangulation_inflation: float = 1.5
+    # Triangulation takes the estimated camera centres as exact, but the estimate moves between
+    # views (each update shifts it by decimetres): a baseline error sigma_b gives a depth error
+    # range * sigma_b / baseline, added to the ray-noise term. Without it, landmarks triangulated
+    # over 1-2 m baselines at 30-100 m altitude were placed 9 % too close (median, seed 1002093485,
+    # against ray casts on the truth terrain; Lidar-ranged ones: 0.3 %), and the estimate lagged
+    # the lander's sideways motion by 10-25 %.
+    triangulation_baseline_sigma_m: float = 0.5
+    # Camera-only landmarks (delayed start) only while the Lidar gives no depth to the frame
+    # (Lidar off, failed or out of sync): beside working Lidar depth they only add error.
+    triangulate_beside_lidar: bool = False
     max_landmark_range_m: float = 5000.0
     # the cloud is kept in scene coordinates, so a 1 Hz Lidar still gives depth to 2 Hz camera frames
     # (the estimated relative motion over one Lidar period is accurate to centimetres)
@@ -460,12 +470,17 @@ class TerrainRelativeNavigator:
         d_scene = rays @ Rsc.T
         d_scene /= np.linalg.norm(d_scene, axis=1, keepdims=True)
         rng = self._lidar_depth(cam, t_s, uv)
+        prev = self._lidar_prev
+        lidar_gives_depth = prev is not None and abs(t_s - prev["t_s"]) <= cfg.lidar_camera_sync_s
         sigma_r = np.full(len(ids), np.nan)
         lid_sig = self.lidar.sigma_range_m if self.lidar is not None else 0.1
         sigma_r[np.isfinite(rng)] = lid_sig + 0.02 * rng[np.isfinite(rng)]
         # delayed start for the rest: multi-view triangulation of the rays kept since the first view
         sigma_theta = sig / K.fx_px
-        for i in np.flatnonzero(~np.isfinite(rng)):
+        delayed = np.flatnonzero(~np.isfinite(rng))
+        if lidar_gives_depth and not cfg.triangulate_beside_lidar:
+            delayed = delayed[:0]
+        for i in delayed:
             tid = int(ids[i])
             rays_i = self._anchors.setdefault(tid, [])
             rays_i.append((c.copy(), d_scene[i].copy(), t_s))
@@ -482,7 +497,10 @@ class TerrainRelativeNavigator:
             if r_now <= 0 or r_now > cfg.max_landmark_range_m or np.any(np.einsum("ij,ij->i", l - cs, ds) <= 0):
                 del self._anchors[tid]
                 continue
-            s_r = cfg.triangulation_inflation * float(np.sqrt(d_scene[i] @ cov @ d_scene[i]))
+            base = cs[-1] - cs[0]
+            base_perp = float(np.linalg.norm(base - (base @ d_scene[i]) * d_scene[i]))
+            s_base = r_now * cfg.triangulation_baseline_sigma_m / max(base_perp, 1e-6)
+            s_r = cfg.triangulation_inflation * float(np.hypot(np.sqrt(d_scene[i] @ cov @ d_scene[i]), s_base))
             if s_r / r_now > cfg.max_relative_depth_sigma:
                 continue
             rng[i] = r_now                      # distance along the current unit ray

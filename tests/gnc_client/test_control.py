@@ -19,6 +19,7 @@ from gnc_client.control import (
     limit_tilt_N,
     replan_due,
     terminal_descent_fraction,
+    terminal_divert_limits,
     terminal_gate_point_m,
 )
 from gnc_client.dynamics import DynamicsParams, GravityModel, TruthDynamics, TruthState, VehicleParams
@@ -287,18 +288,20 @@ def _fly_with_a_jump_at_the_gate(params, jump_m=(8.0, 0.0, 0.0)):
 
 
 def test_a_late_navigation_jump_does_not_make_the_lander_touch_down_sliding():
-    # The controller now believes the target is 8 m away. Its terminal position
-    # loop is capped at terminal_horizontal_speed_max_m_per_s, so the lander
-    # walks there slowly and touches down under the 0.5 m/s requirement.
+    # The controller now believes the target is 8 m away. It hovers, walks there (the
+    # divert's speed cap falls with the distance) and descends only once it is within
+    # the hold radius and slow: it touches down under the 0.5 m/s requirement.
     params = ControllerParams()
     s, h_speeds = _fly_with_a_jump_at_the_gate(params)
     assert s.position_m[2] <= 0.0
-    assert max(h_speeds) < params.terminal_horizontal_speed_max_m_per_s + 0.05
-    assert np.hypot(*s.velocity_m_per_s[:2]) < 0.5
-    assert s.position_m[0] < -2.0  # it did move toward where it believes the target is
-    # With the track phase's 2 m/s limit the same jump flies faster than the cap.
+    assert max(h_speeds) < params.terminal_divert_speed_max_m_per_s + 0.05
+    assert np.hypot(*s.velocity_m_per_s[:2]) < 0.5 * params.terminal_horizontal_speed_max_m_per_s
+    # it landed where it believes the target is (8 m back), not where the jump found it
+    assert s.position_m[0] == pytest.approx(-8.0, abs=params.terminal_hold_radius_m)
+    # Without the hover (a hold radius so wide it never hovers) and with the track phase's
+    # 2 m/s limit the same jump is flown down at more than the touchdown cap.
     _, loose_speeds = _fly_with_a_jump_at_the_gate(
-        dataclasses.replace(params, terminal_horizontal_speed_max_m_per_s=2.0))
+        dataclasses.replace(params, terminal_horizontal_speed_max_m_per_s=2.0, terminal_hold_radius_m=1e6))
     assert max(loose_speeds) > params.terminal_horizontal_speed_max_m_per_s + 0.05
 
 
@@ -317,27 +320,68 @@ def test_terminal_descent_fraction_hovers_a_sliding_lander():
     assert terminal_descent_fraction([0.0, 1.5 * lim, 0.0], p) == pytest.approx(0.5)
     assert terminal_descent_fraction([2.0 * lim, 0.0, 0.0], p) == 0.0
     assert terminal_descent_fraction([3.0, 4.0, 0.0], p) == 0.0
+    # and one that is off the target
+    r = p.terminal_hold_radius_m
+    assert terminal_descent_fraction([0.0, 0.0, 0.0], p, [r, 0.0, 5.0]) == 1.0
+    assert terminal_descent_fraction([0.0, 0.0, 0.0], p, [0.0, 1.5 * r, 0.0]) == pytest.approx(0.5)
+    assert terminal_descent_fraction([0.0, 0.0, 0.0], p, [30.0, -20.0, 0.0]) == 0.0
 
 
-def test_reaching_the_gate_sliding_at_2_m_per_s_still_touches_down_slowly():
-    # A late re-plan left the lander at the gate sliding (1.1 m/s on the default scene, campaign
-    # run 1). It hovers until the slide is under the limit, then descends. The default scene's
-    # lander: its minimum thrust (110 N) is under its weight (150 N), so a descent at full speed
-    # sits on the thrust floor, where the tilt limit leaves ~0.03 m/s^2 sideways.
-    veh = dataclasses.replace(VEHICLE, dry_mass_kg=1100.0, wet_mass_kg=1350.0, thrust_min_N=110.0,
-                              thrust_max_N=1200.0, misalignment_deg=0.0)
+def test_terminal_divert_limits_grow_only_while_hovering():
+    p = ControllerParams()
+    near = terminal_divert_limits(1.0, p, [30.0, 0.0, 0.0])
+    assert near == pytest.approx((p.terminal_horizontal_speed_max_m_per_s, p.feedback_accel_max_m_per_s2,
+                                  p.terminal_tilt_max_deg))
+    far = terminal_divert_limits(0.0, p, [30.0, 0.0, 0.0])
+    assert far == pytest.approx((p.terminal_divert_speed_max_m_per_s, p.terminal_divert_accel_max_m_per_s2,
+                                 p.terminal_divert_tilt_max_deg))
+    # hovering next to the target the speed cap is the near one: it arrives slowly
+    assert terminal_divert_limits(0.0, p, [p.terminal_hold_radius_m, 0.0, 0.0])[0] == pytest.approx(
+        p.terminal_horizontal_speed_max_m_per_s)
+    with pytest.raises(ValueError, match="terminal_divert_tilt_max_deg"):
+        ControllerParams(terminal_divert_tilt_max_deg=10.0)
+
+
+# The default scene's lander: its minimum thrust (110 N) is under its weight (150 N), so a
+# descent at full speed sits on the thrust floor, where the tilt limit leaves ~0.03 m/s^2 sideways.
+SCENE_VEHICLE = dataclasses.replace(VEHICLE, dry_mass_kg=1100.0, wet_mass_kg=1350.0, thrust_min_N=110.0,
+                                    thrust_max_N=1200.0, misalignment_deg=0.0)
+
+
+def _arrive_at_the_gate(params, start_offset_m=(0.0, 0.0, 0.0), start_dv=(0.0, 0.0, 0.0)):
     target = np.zeros(3)
     ref = straight_line_reference([0.0, 0.0, 15.5], [0.0, 0.0, 15.0], tf_s=2.0, v0_m_per_s=0.5, n=8,
                                   mass_kg=1300.0)
     flat = GravityModel.flat(G_ENC)
+    return fly(ref, flat, flat, target, start_offset_m=start_offset_m, start_dv=start_dv, params=params,
+               use_axis=True, t_max=400.0, vehicle=SCENE_VEHICLE)
+
+
+def test_reaching_the_gate_sliding_at_2_m_per_s_still_lands_on_the_target_slowly():
+    # A late retarget left the lander at the gate sliding (1.7 m/s on the default scene,
+    # campaign seed 11981190, which then landed 55 m away). It hovers, kills the slide with the
+    # divert's authority, flies back and descends.
     params = ControllerParams()
-    s, log = fly(ref, flat, flat, target, start_dv=(0.0, -2.0, 0.0), params=params, use_axis=True, t_max=300.0,
-                vehicle=veh)
+    s, log = _arrive_at_the_gate(params, start_dv=(0.0, -2.0, 0.0))
     assert s.position_m[2] <= 0.0
-    assert np.hypot(*s.velocity_m_per_s[:2]) < 0.5
+    assert np.hypot(*s.velocity_m_per_s[:2]) < 0.5 * params.terminal_horizontal_speed_max_m_per_s
     assert abs(s.velocity_m_per_s[2]) < 1.0
-    # without the hover (a limit so loose the fraction stays 1) it touches down sliding
-    loose = dataclasses.replace(params, terminal_horizontal_speed_max_m_per_s=5.0)
-    s2, _ = fly(ref, flat, flat, target, start_dv=(0.0, -2.0, 0.0), params=loose, use_axis=True, t_max=300.0,
-                vehicle=veh)
-    assert np.hypot(*s2.velocity_m_per_s[:2]) > 0.5
+    assert np.hypot(*s.position_m[:2]) < params.terminal_hold_radius_m
+    assert 1300.0 - s.mass_kg < 8.0            # kg: a minute or two of hover
+    # the attitude loop stays calm: never above the divert tilt (plus the slew's overshoot)
+    assert max(np.hypot(*v[:2]) for *_, v, on in log) < 2.05
+    # with the old terminal phase (no hover for distance, near-target authority) it slides away
+    old = dataclasses.replace(params, terminal_hold_radius_m=1e6, terminal_divert_accel_max_m_per_s2=0.05,
+                              terminal_divert_tilt_max_deg=params.terminal_tilt_max_deg)
+    s2, _ = _arrive_at_the_gate(old, start_dv=(0.0, -2.0, 0.0))
+    assert np.hypot(*s2.position_m[:2]) > 25.0
+
+
+def test_arriving_at_the_gate_30_m_off_diverts_back_before_descending():
+    params = ControllerParams()
+    s, log = _arrive_at_the_gate(params, start_offset_m=(30.0, -20.0, 0.0))
+    assert np.hypot(*s.position_m[:2]) < params.terminal_hold_radius_m
+    assert np.hypot(*s.velocity_m_per_s[:2]) < 0.5 * params.terminal_horizontal_speed_max_m_per_s
+    # it hovered while far: below 10 m it was always within twice the hold radius
+    assert all(np.hypot(*p[:2]) < 2.0 * params.terminal_hold_radius_m + 0.5 for t, ph, p, r, v, on in log
+               if p[2] < 10.0)

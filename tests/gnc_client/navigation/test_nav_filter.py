@@ -53,6 +53,49 @@ def test_camera_only_delayed_start():
     assert np.linalg.norm(r["pos_err"][-1]) < 3 * np.sqrt(np.sum(r["sigma_pos"][-1] ** 2))
 
 
+def _count_triangulations(monkeypatch):
+    from gnc_client.navigation import fusion as FU
+    calls = []
+    real = FU._triangulate
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(FU, "_triangulate", counting)
+    return calls
+
+
+def test_no_camera_only_landmarks_beside_working_lidar_depth(monkeypatch):
+    """Triangulated landmarks come only while the Lidar gives no depth (the closed loop found them
+    9 % too close beside Lidar-ranged ones); the switch brings them back."""
+    from gnc_client.navigation import fusion as FU
+    calls = _count_triangulations(monkeypatch)
+    real_depth = FU.TerrainRelativeNavigator._lidar_depth
+
+    def narrow_lidar(self, cam, t_s, uv):     # as on the default scene: Lidar FOV half the camera's
+        out = real_depth(self, cam, t_s, uv)
+        out[np.asarray(uv)[:, 0] > cam.intrinsics.cx_px] = np.nan
+        return out
+
+    monkeypatch.setattr(FU.TerrainRelativeNavigator, "_lidar_depth", narrow_lidar)
+    S.run(seed=1, duration_s=6.0, imu_dt=0.04, lidar_mode="frame")
+    assert len(calls) == 0
+    S.run(seed=1, duration_s=6.0, imu_dt=0.04, lidar_mode="frame", triangulate_beside_lidar=True)
+    assert len(calls) > 0
+
+
+def test_triangulation_counts_the_baseline_error(monkeypatch):
+    """With the pose error between views counted (sigma_b / baseline), a camera-only landmark waits
+    for a longer baseline: fewer are mapped early than with ray noise alone."""
+    def mapped(**cfg):
+        r = S.run(seed=2, duration_s=4.0, imu_dt=0.04, lidar=False, **cfg)
+        return r["nav"].state.n_landmarks
+    n_exact = mapped(triangulation_baseline_sigma_m=0.0)
+    n_counted = mapped()
+    assert n_counted < n_exact, (n_counted, n_exact)
+
+
 def test_position_fixes_bound_absolute_error():
     """Absolute horizontal fixes (as map-relative localisation gives) remove the initial offset."""
     rng = np.random.default_rng(7)

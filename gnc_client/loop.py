@@ -206,7 +206,8 @@ class LandingSimulation:
         retarget = hda.RetargetParams(margin=s.hda.retarget_margin, min_clearance_m=s.hda.min_clearance_m)
         self._hda_params = hda.HdaParams(reach=reach, retarget=retarget,
                                          camera_variance_max=s.hda.camera_variance_max,
-                                         thermal_variance_max=s.hda.thermal_variance_max)
+                                         thermal_variance_max=s.hda.thermal_variance_max,
+                                         hazard_margin_m=s.hda.hazard_margin_m)
         self._lidar_clouds: list[np.ndarray] = []  # recent Lidar clouds in the scene frame (nav pose)
         self._hda_scans: list[np.ndarray] = []    # gimballed HDA scans of the target area (scene frame)
         self._last_maps = None

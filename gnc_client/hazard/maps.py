@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
+import cv2
 import numpy as np
 
 
@@ -110,6 +111,20 @@ def disk_kernel(radius_cells: float) -> np.ndarray:
     r = int(np.floor(radius_cells))
     di, dj = np.mgrid[-r:r + 1, -r:r + 1]
     return (di**2 + dj**2 <= radius_cells**2 + 1e-9).astype(np.float64)
+
+
+def hazard_margin_safety(safety: np.ndarray, valid: np.ndarray, radius_cells: float) -> np.ndarray:
+    """Each valid cell's safety becomes the lowest valid safety within ``radius_cells`` (a grey
+    erosion over a disk): a keep-out margin around every hazard the sensors flagged, so that
+    thresholding the result flags the hazards grown by the margin. Invalid cells stay NaN and
+    are ignored by their neighbours; radius 0 returns the map unchanged."""
+    s = np.asarray(safety, dtype=float)
+    v = np.asarray(valid, dtype=bool) & np.isfinite(s)
+    if radius_cells < 1.0:
+        return np.where(v, s, np.nan)
+    kernel = disk_kernel(radius_cells).astype(np.uint8)
+    low = cv2.erode(np.where(v, s, np.inf).astype(np.float32), kernel, borderType=cv2.BORDER_REPLICATE)
+    return np.where(v, np.minimum(s, low.astype(float)), np.nan)
 
 
 @dataclass(frozen=True)

@@ -207,3 +207,53 @@ def test_current_target_reachability_comes_from_guidance():
     strict = select_target(m, [-12.0, 0.0, 0.0], RetargetParams(current_reach_from_guidance=False))
     assert strict.changed and "reach class U" in strict.reason
     assert np.hypot(strict.target_m[0] - 12.0, strict.target_m[1]) <= GRID.cell_m
+
+
+def test_hazard_margin_grows_every_flag_by_its_radius():
+    from gnc_client.hazard.maps import hazard_margin_safety
+    s = np.full((21, 21), 0.95)
+    s[10, 10] = 0.1                     # one flagged cell
+    valid = np.ones_like(s, dtype=bool)
+    valid[0, :] = False                 # an unseen row: stays NaN and does not spread
+    out = hazard_margin_safety(s, valid, 2.0)
+    i, j = np.mgrid[:21, :21]
+    inside = (i - 10) ** 2 + (j - 10) ** 2 <= 4
+    assert np.all(out[inside] == pytest.approx(0.1)) and np.all(out[~inside & valid] == pytest.approx(0.95))
+    assert np.all(np.isnan(out[0]))
+    np.testing.assert_array_equal(hazard_margin_safety(s, valid, 0.0)[valid], s[valid])
+    # monotone: a margin never raises a cell's safety
+    rnd = np.random.default_rng(0).uniform(size=(30, 30))
+    assert np.all(hazard_margin_safety(rnd, np.ones_like(rnd, bool), 3.0) <= rnd + 1e-7)
+
+
+def test_assess_keeps_the_margin_around_a_block():
+    """A 0.8 m block on flat ground: with the default 1 m margin, the flagged area is the footprint-
+    sized hazard grown by 1 m, and the chosen site keeps clear of it."""
+    rng = np.random.default_rng(4)
+    grid = GridSpec.centred((0.0, 0.0), 0.5, (96, 96))
+    cloud = _flat_cloud(grid, rng)
+    on_block = np.hypot(cloud[:, 0] - 3.0, cloud[:, 1] - 2.0) < 1.0
+    cloud[on_block, 2] += 0.8
+    kw = dict(grid=grid, lander=LANDER, position_m=[0.0, 0.0, 100.0], velocity_m_per_s=[0.0, 0.0, -3.0],
+              current_target_m=[3.0, 2.0, 0.0], point_clouds_scene_m=cloud,
+              plume_sources_m=[[40.0, -40.0]], exclusion_radius_m=10.0)
+    reach = ReachParams(a_max_along_m_per_s2=0.5, a_max_cross_m_per_s2=0.5)
+    plain, _ = assess(**kw, params=HdaParams(reach=reach, hazard_margin_m=0.0))
+    kept, dec = assess(**kw, params=HdaParams(reach=reach))
+    flagged = lambda m: m.safety_valid & (np.nan_to_num(m.safety, nan=1.0) < 0.55)
+    assert flagged(plain).sum() > 0 and flagged(kept).sum() > flagged(plain).sum()
+    assert np.all(flagged(kept)[flagged(plain)])
+    # every flag of the margined map lies within 1 m (plus half a cell) of a flag of the plain one
+    from scipy.ndimage import distance_transform_edt
+    d = distance_transform_edt(~flagged(plain)) * grid.cell_m
+    assert d[flagged(kept)].max() <= 1.0 + 0.5 * grid.cell_m
+    assert dec.changed and "unsafe" in dec.reason
+
+
+def test_slope_at_the_tip_over_limit_is_never_safe_and_two_thirds_of_it_on_smooth_ground_is():
+    from gnc_client.hazard import default_rules, evaluate
+    rb = default_rules().rulebases["lidar"]
+    assert evaluate(rb, 1.0, 0.0) < 0.2 and evaluate(rb, 0.95, 0.1) < 0.55
+    assert evaluate(rb, 0.67, 0.1) > 0.55       # 8 deg under a 12 deg tip-over: safe
+    with pytest.raises(ValueError, match="hazard_margin_m"):
+        HdaParams(hazard_margin_m=-1.0)

@@ -137,6 +137,7 @@ class NavigatorConfig:
     # (the estimated relative motion over one Lidar period is accurate to centimetres)
     lidar_camera_sync_s: float = 1.05
     lidar_depth_window_px: int = 5
+    lidar_depth_step_fraction: float = 0.03   # a window spanning more depth than this is a step
     altimeter_radius_m: float = 30.0
     # Lidar elevation-image landmarks: off by default.  On the small scene's 32 x 32 Lidar the
     # elevation-image tracks were mostly wrong (re-observation NIS in the thousands) and the one
@@ -445,10 +446,25 @@ class TerrainRelativeNavigator:
         ok = (u >= 0) & (u < W) & (v >= 0) & (v < H)
         depth = np.full(H * W, np.inf, np.float32)
         np.minimum.at(depth, v[ok] * W + u[ok], x[ok, 2].astype(np.float32))
+        depth = depth.reshape(H, W)
         # window at least one Lidar beam spacing wide (in camera pixels)
         spacing = K.fx_px * self.lidar.pixel_angle_rad if self.lidar is not None else 1.0
         k = max(self.config.lidar_depth_window_px, 2 * int(np.ceil(0.5 * spacing)) + 1)
-        depth = cv2.erode(depth.reshape(H, W), np.ones((k, k), np.uint8))   # nearest return in the window
+        box = np.ones((k, k), np.uint8)
+        has = np.isfinite(depth)
+        near = cv2.erode(depth, box)                                    # nearest return in the window
+        far = cv2.dilate(np.where(has, depth, -np.inf).astype(np.float32), box)
+        total = cv2.boxFilter(np.where(has, depth, 0.0).astype(np.float32), -1, (k, k), normalize=False,
+                              borderType=cv2.BORDER_CONSTANT)
+        count = cv2.boxFilter(has.astype(np.float32), -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            mean = total / count
+            smooth = (far - near) <= self.config.lidar_depth_step_fraction * near
+        # On a continuous surface the window's mean is the depth at its centre; the nearest
+        # return was biased short by the depth gradient across half a window (0.3-0.5 % on the
+        # default scene's oblique views, against ray casts on the truth terrain). Across a depth
+        # step (a block's edge) the nearest return is kept: the feature is on the near surface.
+        depth = np.where(smooth, mean, near)
         ui = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
         vi = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
         z = depth[vi, ui].astype(float)

@@ -298,3 +298,42 @@ def test_nan_imu_keeps_state_finite():
         out = E.predict(st, np.array([np.nan, 0, 0]), np.zeros(3), 0.1, S.gravity)
     assert np.all(np.isfinite(out.position_m)) and np.all(np.isfinite(out.covariance))
     assert np.trace(out.covariance) > np.trace(st.covariance)
+
+
+def test_lidar_depth_of_camera_features_is_unbiased_on_an_oblique_plane():
+    """Camera 300 m above a 25 deg slope, Lidar returns at its beam spacing: the depth given to a
+    feature is within 0.1 % of the ray's analytic range (the nearest return in the window was
+    0.3-0.5 % short on the default scene); at a depth step the near surface is kept."""
+    rng = np.random.default_rng(5)
+    traj = S.Trajectory()
+    nav, *_ = S.make_navigator(traj, rng)
+    cam = nav.cameras["nav_cam"]
+    c, Rsc = nav._camera_pose(cam)
+    n = np.array([np.sin(np.radians(25.0)), 0.0, np.cos(np.radians(25.0))])      # plane normal
+    p0 = c - np.array([0.0, 0.0, 300.0])
+    # Lidar returns: a dense grid of rays from the camera centre, hit on the plane
+    a = np.linspace(-0.3, 0.3, 200)
+    A, B = np.meshgrid(a, a)
+    d = np.stack([A.ravel(), B.ravel(), np.ones(A.size)], 1) @ Rsc.T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = ((p0 - c) @ n) / (d @ n)
+    pts = c + r[:, None] * d
+    nav._lidar_prev = {"t_s": nav.state.t_s, "points_scene": pts}
+    K = cam.intrinsics
+    uv = rng.uniform([100, 100], [400, 400], size=(50, 2))
+    rays = np.stack([(uv[:, 0] - K.cx_px) / K.fx_px, (uv[:, 1] - K.cy_px) / K.fy_px, np.ones(50)], 1) @ Rsc.T
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    truth = ((p0 - c) @ n) / (rays @ n)
+    got = nav._lidar_depth(cam, nav.state.t_s, uv)
+    assert np.all(np.isfinite(got))
+    # pixel rounding of the feature costs up to half a pixel of the depth gradient: well under 0.1 %
+    assert np.max(np.abs(got / truth - 1.0)) < 1e-3, np.abs(got / truth - 1.0).max()
+    # a block in front of half the window: the nearest surface wins
+    step = pts.copy()
+    front = (pts - c) @ Rsc[:, 0] > 0.0
+    step[front] = c + 0.8 * (pts[front] - c)
+    nav._lidar_prev = {"t_s": nav.state.t_s, "points_scene": step}
+    edge = np.array([[K.cx_px + 1.0, K.cy_px]])
+    ray = np.array([1.0 / K.fx_px, 0.0, 1.0]) @ Rsc.T
+    ray /= np.linalg.norm(ray)
+    assert nav._lidar_depth(cam, nav.state.t_s, edge)[0] == pytest.approx(0.8 * ((p0 - c) @ n) / (ray @ n), rel=0.01)

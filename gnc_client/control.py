@@ -379,7 +379,7 @@ def terminal_descent_fraction(velocity_m_per_s, params: ControllerParams, offset
 
 def terminal_divert_limits(descent_fraction: float, params: ControllerParams,
                            offset_m) -> tuple[float, float, float]:
-    """(speed cap, horizontal acceleration limit, tilt limit in degrees) of the terminal
+    """(speed cap [m/s], horizontal acceleration limit [m/s^2], tilt limit [deg]) of the terminal
     horizontal loop: the near-target limits while descending at full speed, the divert
     limits while hovering, linear in between. The speed cap also falls with the distance
     (the position loop's own approach speed) so a divert arrives slow enough to descend."""
@@ -422,18 +422,18 @@ def control_command(t_s: float, position_m, velocity_m_per_s, mass_kg: float, re
         # Horizontal: hold over the target, at rest. A good plan ends there anyway; a bad one
         # (a late re-plan that found only a long, drifting solution) must not be followed
         # down-range at metres per second.
-        offset = target - r
-        fraction = terminal_descent_fraction(v, params, offset)
-        speed_max, accel_max, tilt_max = terminal_divert_limits(fraction, params, offset)
+        offset_m = target - r
+        fraction = terminal_descent_fraction(v, params, offset_m)
+        speed_max_m_per_s, accel_max_m_per_s2, tilt_max_deg = terminal_divert_limits(fraction, params, offset_m)
         p_ref = np.array([target[0], target[1], p_ref[2]])
         v_ref = np.array([0.0, 0.0, v_ref[2]])
-        a_des = feedback_acceleration_m_per_s2(p_ref - r, v_ref - v, params, speed_max, accel_max)
+        a_des = feedback_acceleration_m_per_s2(p_ref - r, v_ref - v, params, speed_max_m_per_s, accel_max_m_per_s2)
         # Vertical: a constant, slow descent.
         a_des[2] = params.terminal_velocity_gain_per_s * (
             -params.terminal_descent_speed_m_per_s * fraction - v[2])
         thrust = float(mass_kg) * (a_des - non_thrust_acceleration_m_per_s2(r, v, gravity))
-        floor = vehicle.thrust_min_N * math.cos(math.radians(tilt_max))
-        thrust = limit_tilt_N(thrust, tilt_max, floor)
+        floor_N = vehicle.thrust_min_N * math.cos(math.radians(tilt_max_deg))
+        thrust = limit_tilt_N(thrust, tilt_max_deg, floor_N)
     if thrust_axis_scene is not None:
         # Push only as hard as the present thrust axis serves the request, so a
         # slewing lander does not fire at full throttle in the wrong direction.

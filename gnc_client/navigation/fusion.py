@@ -430,12 +430,17 @@ class TerrainRelativeNavigator:
         c = self.state.position_m + Rsb @ cam.T_body_sensor[:3, 3]
         return c, Rsb @ cam.T_body_sensor[:3, :3]
 
+    def _lidar_synced(self, t_s: float) -> bool:
+        """Whether the latest Lidar cloud is recent enough to give depth to a frame at ``t_s``."""
+        prev = self._lidar_prev
+        return prev is not None and abs(t_s - prev["t_s"]) <= self.config.lidar_camera_sync_s
+
     def _lidar_depth(self, cam: CameraMount, t_s: float, uv: np.ndarray) -> np.ndarray:
         """Range along each pixel's ray from the latest Lidar cloud (NaN where not covered)."""
         out = np.full(len(uv), np.nan)
-        prev = self._lidar_prev
-        if prev is None or abs(t_s - prev["t_s"]) > self.config.lidar_camera_sync_s or len(uv) == 0:
+        if not self._lidar_synced(t_s) or len(uv) == 0:
             return out
+        prev = self._lidar_prev
         c, Rsc = self._camera_pose(cam)
         x = (prev["points_scene"] - c) @ Rsc            # scene -> camera
         x = x[x[:, 2] > 0]
@@ -486,15 +491,13 @@ class TerrainRelativeNavigator:
         d_scene = rays @ Rsc.T
         d_scene /= np.linalg.norm(d_scene, axis=1, keepdims=True)
         rng = self._lidar_depth(cam, t_s, uv)
-        prev = self._lidar_prev
-        lidar_gives_depth = prev is not None and abs(t_s - prev["t_s"]) <= cfg.lidar_camera_sync_s
         sigma_r = np.full(len(ids), np.nan)
         lid_sig = self.lidar.sigma_range_m if self.lidar is not None else 0.1
         sigma_r[np.isfinite(rng)] = lid_sig + 0.02 * rng[np.isfinite(rng)]
         # delayed start for the rest: multi-view triangulation of the rays kept since the first view
         sigma_theta = sig / K.fx_px
         delayed = np.flatnonzero(~np.isfinite(rng))
-        if lidar_gives_depth and not cfg.triangulate_beside_lidar:
+        if self._lidar_synced(t_s) and not cfg.triangulate_beside_lidar:
             delayed = delayed[:0]
         for i in delayed:
             tid = int(ids[i])

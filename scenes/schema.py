@@ -359,7 +359,7 @@ class Hda:
     retarget_margin: float = spec(0.25, lo=0.0, hi=10.0, doc="hysteresis: a new site must score this much better")
     min_clearance_m: float = spec(3.0, lo=0.0, hi=100.0,
                                   doc="safe ground needed around a chosen site beyond the footprint (landing dispersion)")
-    hazard_margin_m: float = spec(1.0, lo=0.0, hi=100.0,
+    hazard_margin_m: float = spec(1.25, lo=0.0, hi=100.0,
                                   doc="keep-out margin grown around every flagged hazard (a cell's safety is the "
                                       "lowest within this radius)")
     camera_variance_max: float = spec(0.1, lo=0.0, hi=1e6, lo_open=True,

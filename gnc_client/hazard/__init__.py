@@ -80,7 +80,7 @@ class HdaParams:
     # Keep-out margin around flagged hazards (RULES.md "Hazard margin"): the Lidar's gridded
     # residual misses block rims by about a cell, so 96 % of truly unsafe cells were flagged and
     # the misses lay a median 0.5 m from a flag (20-run campaign, stored maps).
-    hazard_margin_m: float = 1.0
+    hazard_margin_m: float = 1.25
     detect_blocks: bool = True
     reach: ReachParams = field(default_factory=ReachParams)
     retarget: RetargetParams = field(default_factory=RetargetParams)

@@ -25,6 +25,16 @@ covariance is the residual scale times ``(J^T W J)^-1``, inflated by the number 
 independent DEM error patch (the DEM error is correlated over ``correlation_m``: thousands of
 points on a few patches do not average it down).
 
+**Tilt.** From high gate the lever arms are long: at 1700 m range an attitude error of 0.4 deg
+tilts a 800 m cloud by a height ramp of +-2.5 m, which no translation removes. On a canyon a
+shift along the axis then fits that ramp better than the true shift (seen: the first fix of
+default-scene seed 4150813551 moved the estimate 50 m the wrong way with a 7 m sigma, and every
+later fix failed the gate). With ``tilt_sigma_rad`` > 0 both steps also fit a tilt ``psi`` about
+the body's horizontal axes, which moves point i's height by ``psi_x a_y - psi_y a_x``, under a
+zero-mean prior of that sigma (ridge least squares per grid cell; two more columns in
+Gauss-Newton). Its horizontal share is left to the translation, and ``M`` is computed with the
+tilt columns in the normal equations, so the filter still sees how the fix answers the attitude.
+
 :class:`DemGrid` is the DEM as a bilinear surface with its gradient (vectorised).
 """
 from __future__ import annotations
@@ -120,8 +130,13 @@ def translation_attitude_jacobian(J: np.ndarray, w: np.ndarray, lever_m: np.ndar
 def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: DemGrid, sigma_xy_m: float,
                 n_sigma: float = 3.0, max_points: int = 3000, max_grid: int = 25, iterations: int = 10,
                 min_points: int = 100, min_inside_fraction: float = 0.7, huber_k: float = 1.5,
-                rng: np.random.Generator | None = None) -> DemFix:
-    """Register a scene-frame cloud on the DEM (see the module docstring)."""
+                tilt_sigma_rad: float = 0.0, rng: np.random.Generator | None = None) -> DemFix:
+    """Register a scene-frame cloud on the DEM (see the module docstring).
+
+    ``tilt_sigma_rad`` > 0 also fits a tilt of the cloud about the body's horizontal axes, with
+    that prior sigma (the filter's attitude sigma): see "Tilt" in the module docstring."""
+    if not (np.isfinite(tilt_sigma_rad) and tilt_sigma_rad >= 0.0):
+        raise ValueError(f"match_cloud: tilt_sigma_rad must be finite and >= 0, got {tilt_sigma_rad!r}")
     pts = np.asarray(points_scene_m, float).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) < min_points:
@@ -130,6 +145,11 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         # evenly spaced subset: deterministic, covers the whole footprint
         pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(np.int64)]
     n = len(pts)
+    lever = pts - np.asarray(body_position_m, float).reshape(3)
+    tilt = float(tilt_sigma_rad) > 0.0
+    # points per independent DEM-error patch: they share one error, so they do not average it
+    cells_g = np.unique(np.floor(pts[:, :2] / dem.correlation_m).astype(np.int64), axis=0)
+    infl_g = max(1.0, n / max(len(cells_g), 1))
     # 1. coarse search
     half = n_sigma * max(float(sigma_xy_m), 0.0)
     step = max(dem.cell_m, 2.0 * half / max(max_grid - 1, 1))
@@ -143,60 +163,86 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     if frac.max() < min_inside_fraction:
         return _fail(f"cloud leaves the DEM ({frac.max():.0%} of the points inside)", n)
     e = np.where(inside, pts[None, :, 2] - z, np.nan)
-    dz = np.nanmedian(e, axis=1)
-    # trimmed sum of squares (the worst 10 % of the residuals are blocks, edges, holes)
-    dev = np.where(inside, (e - dz[:, None]) ** 2, np.inf)
     keep = max(int(0.9 * n), 3)
-    sse = np.partition(dev, keep - 1, axis=1)[:, :keep].sum(axis=1)
+    if tilt:
+        # height offset and tilt per candidate by ridge least squares: a tilt psi about the body
+        # moves point i's height by psi_x a_y - psi_y a_x (a: the point's lever from the body)
+        X = np.stack([np.ones(n), lever[:, 1], -lever[:, 0]], axis=1)
+        lam = dem.sigma_m**2 * infl_g / float(tilt_sigma_rad) ** 2
+        W = inside.astype(float)
+        A = np.einsum("mn,ni,nj->mij", W, X, X) + np.diag([1e-9 * n, lam, lam])
+        g = np.einsum("mn,ni->mi", np.where(inside, e, 0.0), X)
+        beta = np.linalg.solve(A, g[..., None])[..., 0]                                  # (m, 3)
+        dev = np.where(inside, (e - beta @ X.T) ** 2, np.inf)
+        prior = lam * (beta[:, 1] ** 2 + beta[:, 2] ** 2)
+        dz = beta[:, 0]
+    else:
+        dz = np.nanmedian(e, axis=1)
+        dev = np.where(inside, (e - dz[:, None]) ** 2, np.inf)
+        prior = 0.0
+    # trimmed sum of squares (the worst 10 % of the residuals are blocks, edges, holes)
+    sse = np.partition(dev, keep - 1, axis=1)[:, :keep].sum(axis=1) + prior
     sse = np.where(frac >= min_inside_fraction, sse, np.inf)
     b = int(np.argmin(sse))
     t = np.array([ox[b], oy[b], -dz[b]])
+    # the fitted tilt is what the cloud has; the Gauss-Newton tilt is the correction applied to it
+    psi = -np.array([beta[b, 1], beta[b, 2]]) if tilt else np.zeros(2)
     # grid posterior: the cost surface of a canyon is a long valley along its axis with several
     # dips; its spread (not the local curvature of one dip) is the horizontal uncertainty
     s2_grid = sse[b] / max(keep - 3, 1)
-    cells_g = np.unique(np.floor(pts[:, :2] / dem.correlation_m).astype(np.int64), axis=0)
-    infl_g = max(1.0, n / max(len(cells_g), 1))
     logl = -(sse - sse[b]) / (2.0 * s2_grid * infl_g)
     wg = np.exp(np.where(np.isfinite(logl), logl, -np.inf))
     wg /= wg.sum()
     mean_g = np.array([wg @ ox, wg @ oy])
     d = np.stack([ox - mean_g[0], oy - mean_g[1]], axis=1)
     cov_grid = np.einsum("m,mi,mj->ij", wg, d, d) + np.eye(2) * step**2 / 12.0
-    # 2. Gauss-Newton (Huber IRLS)
+    # 2. Gauss-Newton (Huber IRLS) on the translation, and the tilt if fitted
+    npar = 5 if tilt else 3
     w = np.ones(n)
-    J = np.zeros((n, 3))
+    X5 = np.zeros((n, npar))
     r = np.zeros(n)
     ok = np.zeros(n, bool)
+    lam = 0.0
+    # the tilt as in the coarse search: it moves heights only (its horizontal share is the translation's)
+    ramp = np.stack([lever[:, 1], -lever[:, 0]], axis=1)
     for _ in range(iterations):
         zs, gx, gy = dem.sample(pts[:, 0] + t[0], pts[:, 1] + t[1])
         ok = np.isfinite(zs)
         if ok.sum() < min_points:
             return _fail(f"only {int(ok.sum())} points on the DEM after the fit", n)
-        r = np.where(ok, pts[:, 2] + t[2] - zs, 0.0)
         J = np.stack([-np.where(ok, gx, 0.0), -np.where(ok, gy, 0.0), np.ones(n)], axis=1)
+        X5 = np.concatenate([J, ramp], axis=1) if tilt else J
+        r = np.where(ok, pts[:, 2] + t[2] - zs, 0.0) + (X5[:, 3:] @ psi if tilt else 0.0)
         scale = 1.4826 * float(np.median(np.abs(r[ok] - np.median(r[ok])))) + 1e-3
         a = np.abs(r) / (huber_k * scale)
         w = np.where(ok, np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12)), 0.0)
-        A = (J * w[:, None]).T @ J
-        g = (J * w[:, None]).T @ r
+        A = (X5 * w[:, None]).T @ X5
+        g = (X5 * w[:, None]).T @ r
+        if tilt:
+            lam = scale**2 * infl_g / float(tilt_sigma_rad) ** 2
+            A[3:, 3:] += lam * np.eye(2)
+            g[3:] += lam * psi
         try:
-            dt = -np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(3), g)
+            step_p = -np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(npar), g)
         except np.linalg.LinAlgError:
             return _fail("singular normal equations", n)
-        t = t + dt
-        if np.linalg.norm(dt) < 1e-3:
+        t = t + step_p[:3]
+        if tilt:
+            psi = psi + step_p[3:]
+        if np.linalg.norm(step_p[:3]) < 1e-3:
             break
-    A = (J * w[:, None]).T @ J
-    dof = max(float(w.sum()) - 3.0, 1.0)
+    A = (X5 * w[:, None]).T @ X5
+    if tilt:
+        A[3:, 3:] += lam * np.eye(2)
+    dof = max(float(w.sum()) - npar, 1.0)
     s2 = float(np.sum(w * r**2) / dof)
-    # points per independent DEM-error patch: they share one error, so they do not average it
     cells = np.unique(np.floor(pts[ok, :2] / dem.correlation_m).astype(np.int64), axis=0)
     inflation = max(1.0, float(ok.sum()) / max(len(cells), 1))
     try:
         Ainv = np.linalg.inv(A)
     except np.linalg.LinAlgError:
         return _fail("singular normal equations", n)
-    cov = s2 * inflation * Ainv
+    cov = s2 * inflation * Ainv[:3, :3]
     cov = 0.5 * (cov + cov.T)
     spread = float(np.max(np.linalg.eigvalsh(cov_grid)))
     if spread > step**2 and spread > 4.0 * float(np.max(np.linalg.eigvalsh(cov[:2, :2]))):
@@ -205,5 +251,10 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         t[2] = -float(dz[b])
         cov[:2, :2] = cov_grid
         cov[:2, 2] = cov[2, :2] = 0.0
-    Mth = translation_attitude_jacobian(J, w, pts - np.asarray(body_position_m, float))
+    if tilt:
+        # the translation's answer to an attitude error, with the tilt in the fit absorbing its share
+        B = np.einsum("n,ni,nj->ij", w, X5, np.cross(lever, X5[:, :3]))
+        Mth = np.linalg.solve(A, B)[:3]
+    else:
+        Mth = translation_attitude_jacobian(X5, w, lever)
     return DemFix(True, t, cov, Mth, int(ok.sum()), float(np.sqrt(s2)))

@@ -169,6 +169,7 @@ class NavigatorConfig:
     dem_fix_bias_tau_s: float = 20.0
     dem_fix_white_xy_m: float = 2.0
     dem_fix_white_z_m: float = 0.3
+    dem_fix_tilt: bool = True               # fit the cloud's tilt too (dem_match "Tilt"), prior = attitude sigma
     dem_fix_max_rejects: int = 3            # consecutive gate failures before the position is widened
     # Low in the descent the cloud covers a few DEM cells (a 20 deg Lidar at 100 m: 9 cells of 4 m),
     # where a horizontal registration on a 1 m-noisy DEM is a guess: on the 10-run default campaign
@@ -693,7 +694,8 @@ class TerrainRelativeNavigator:
         c = st.position_m + Rsb @ T[:3, 3]
         pts = np.asarray(points_sensor_m, float).reshape(-1, 3) @ R_ss.T + c
         sig = float(np.sqrt(np.max(np.linalg.eigvalsh(st.position_covariance[:2, :2]))))
-        fix = match_cloud(pts, st.position_m, self.dem, sig, n_sigma=self.config.dem_fix_n_sigma)
+        tilt = float(np.sqrt(np.max(np.linalg.eigvalsh(st.attitude_covariance)))) if self.config.dem_fix_tilt else 0.0
+        fix = match_cloud(pts, st.position_m, self.dem, sig, n_sigma=self.config.dem_fix_n_sigma, tilt_sigma_rad=tilt)
         if not fix.ok:
             self._event(t_s, "dropout", lid.name + ".dem", fix.reason)
             return None

@@ -137,7 +137,9 @@ def test_safety_extremes_and_output_range():
 def test_rules_file_errors_name_the_field(tmp_path):
     text = DEFAULT_RULES_PATH.read_text()
     bad = tmp_path / "bad.toml"
-    bad.write_text(text.replace('["H", "M", "L", "P"],  # F', '["H", "M", "Q", "P"],  # F'))
+    f_row = '["H", "H", "L", "P"],  # F '
+    assert f_row in text, "the test edits the lidar table's F row"
+    bad.write_text(text.replace(f_row, '["H", "H", "Q", "P"],  # F '))
     with pytest.raises(ValueError, match=r"rulebases\.lidar\.table\[1, 2\] = 'Q'"):
         load_rules(bad)
     bad.write_text(text.replace("[0.25, 0.45, 0.5, 0.7], [0.6", "[0.45, 0.25, 0.5, 0.7], [0.6", 1))

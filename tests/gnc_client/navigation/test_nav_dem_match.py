@@ -1,4 +1,6 @@
 """Lidar-to-DEM registration: recovers a known offset, its attitude Jacobian, bilinear gradients."""
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -109,3 +111,47 @@ def test_a_small_cloud_fixes_only_the_height(dem, half_m, horizontal):
         assert np.linalg.norm(nav.state.position_m[:2] - c_true[:2]) < 0.5 * np.linalg.norm(err[:2])
     else:
         assert np.all(np.abs(moved[:2]) < 0.05)                      # the horizontal is left alone
+
+
+def _recorded_fix():
+    """The first DEM fix of default-scene seed 4150813551, as flown: 3000 points of a 1690 m range
+    Lidar cloud over the canyon, placed with the estimated pose (position 15 m and attitude 0.47 deg
+    off), and the prior DEM around it."""
+    d = np.load(Path(__file__).parent / "data" / "dem_fix_tilted_cloud.npz")
+    dem = DemGrid(d["dem_heights_m"].astype(float), float(d["dem_x0_m"]), float(d["dem_y0_m"]), float(d["dem_cell_m"]),
+                  float(d["dem_sigma_m"]), float(d["dem_correlation_m"]))
+    return d, dem
+
+
+def test_tilt_aware_fit_finds_the_right_dip_of_a_canyon_from_high_gate():
+    d, dem = _recorded_fix()
+    pts, body = d["points_scene_m"].astype(float), d["body_position_m"]
+    dp, dth = d["true_position_error_m"], d["true_attitude_error_rad"]
+    # translation only: the attitude error tilts the cloud by a ramp of +-1.4 m, which a shift
+    # along the canyon axis fits better than the true one (50 m off: the fix that broke the run)
+    plain = match_cloud(pts, body, dem, float(d["sigma_xy_m"]))
+    assert plain.ok
+    assert np.linalg.norm(plain.offset_m[:2] - (dp + plain.J_attitude @ dth)[:2]) > 30.0
+    # with the tilt fitted under the filter's attitude prior (0.2 deg per axis)
+    fix = match_cloud(pts, body, dem, float(d["sigma_xy_m"]), tilt_sigma_rad=np.radians(0.2))
+    assert fix.ok, fix.reason
+    predicted = dp + fix.J_attitude @ dth
+    assert np.linalg.norm(fix.offset_m[:2] - predicted[:2]) < 6.0      # inside the filter's 6 m DEM-fix bias sigma
+    assert abs(fix.offset_m[2] - predicted[2]) < 0.5
+    # the tilt takes the roll and pitch out of the translation: its height is the position error's
+    assert abs(fix.offset_m[2] - dp[2]) < 0.5
+
+
+def test_tilt_aware_fit_agrees_with_its_attitude_jacobian(dem):
+    rng = np.random.default_rng(4)
+    body = np.array([-700.0, -900.0, 1500.0])
+    true = _cloud(rng, centre=(100.0, 0.0), half=350.0)
+    dth = np.radians([-0.1, 0.43, 0.14])
+    dp = np.array([1.4, -15.0, -25.0])
+    est = body - dp + (true - body) @ so3_exp(-dth).T
+    fix = match_cloud(est, body - dp, dem, sigma_xy_m=17.0, tilt_sigma_rad=np.radians(0.25))
+    assert fix.ok, fix.reason
+    np.testing.assert_allclose(fix.offset_m, dp + fix.J_attitude @ dth, atol=0.3)
+    assert abs(fix.offset_m[2] - dp[2]) < 0.3
+    with pytest.raises(ValueError, match="tilt_sigma_rad"):
+        match_cloud(est, body - dp, dem, sigma_xy_m=17.0, tilt_sigma_rad=-1.0)

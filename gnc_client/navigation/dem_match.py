@@ -113,18 +113,21 @@ def _fail(why: str, n: int = 0) -> DemFix:
     return DemFix(False, nan3, np.full((3, 3), np.nan), np.full((3, 3), np.nan), n, float("nan"), why)
 
 
-def translation_attitude_jacobian(J: np.ndarray, w: np.ndarray, lever_m: np.ndarray) -> np.ndarray:
+def translation_attitude_jacobian(J: np.ndarray, w: np.ndarray, lever_m: np.ndarray,
+                                  normal: np.ndarray | None = None) -> np.ndarray:
     """``M`` of the module docstring: how the fitted translation answers an attitude error.
 
-    ``J`` (n,3) residual rows, ``w`` (n,) weights, ``lever_m`` (n,3) points minus the body origin.
+    ``J`` (n,k) residual rows whose first 3 columns are the translation's (more columns: other
+    fitted parameters, such as the tilt), ``w`` (n,) weights, ``lever_m`` (n,3) points minus the
+    body origin, ``normal`` the fit's (k,k) normal matrix (default ``J^T W J``; a prior adds to it).
     A global attitude error ``dtheta`` moves point i by ``dtheta x a_i``, which changes its
-    residual by ``J_i . (dtheta x a_i) = (a_i x J_i) . dtheta``; the weighted least-squares
-    translation absorbs ``(J^T W J)^-1 sum w J_i (a_i x J_i)^T dtheta``.
+    residual by ``J_i[:3] . (dtheta x a_i) = (a_i x J_i[:3]) . dtheta``; the weighted least-squares
+    fit absorbs ``normal^-1 sum w J_i (a_i x J_i[:3])^T dtheta``, of which M is the translation's rows.
     """
-    A = np.einsum("n,ni,nj->ij", w, J, J)
-    Ja = np.cross(lever_m, J)
+    A = np.einsum("n,ni,nj->ij", w, J, J) if normal is None else np.asarray(normal, float)
+    Ja = np.cross(lever_m, J[:, :3])
     B = np.einsum("n,ni,nj->ij", w, J, Ja)
-    return np.linalg.solve(A, B)
+    return np.linalg.solve(A, B)[:3]
 
 
 def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: DemGrid, sigma_xy_m: float,
@@ -146,7 +149,9 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         pts = pts[np.linspace(0, len(pts) - 1, max_points).astype(np.int64)]
     n = len(pts)
     lever = pts - np.asarray(body_position_m, float).reshape(3)
-    tilt = float(tilt_sigma_rad) > 0.0
+    fit_tilt = float(tilt_sigma_rad) > 0.0
+    # a tilt psi about the body moves point i's height by psi_x a_y - psi_y a_x (a: its lever)
+    ramp = np.stack([lever[:, 1], -lever[:, 0]], axis=1)
     # points per independent DEM-error patch: they share one error, so they do not average it
     cells_g = np.unique(np.floor(pts[:, :2] / dem.correlation_m).astype(np.int64), axis=0)
     infl_g = max(1.0, n / max(len(cells_g), 1))
@@ -164,15 +169,14 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         return _fail(f"cloud leaves the DEM ({frac.max():.0%} of the points inside)", n)
     e = np.where(inside, pts[None, :, 2] - z, np.nan)
     keep = max(int(0.9 * n), 3)
-    if tilt:
-        # height offset and tilt per candidate by ridge least squares: a tilt psi about the body
-        # moves point i's height by psi_x a_y - psi_y a_x (a: the point's lever from the body)
-        X = np.stack([np.ones(n), lever[:, 1], -lever[:, 0]], axis=1)
+    if fit_tilt:
+        # height offset and tilt per candidate by ridge least squares
+        X = np.column_stack([np.ones(n), ramp])
         lam = dem.sigma_m**2 * infl_g / float(tilt_sigma_rad) ** 2
         W = inside.astype(float)
-        A = np.einsum("mn,ni,nj->mij", W, X, X) + np.diag([1e-9 * n, lam, lam])
-        g = np.einsum("mn,ni->mi", np.where(inside, e, 0.0), X)
-        beta = np.linalg.solve(A, g[..., None])[..., 0]                                  # (m, 3)
+        A_cells = np.einsum("mn,ni,nj->mij", W, X, X) + np.diag([1e-9 * n, lam, lam])
+        g_cells = np.einsum("mn,ni->mi", np.where(inside, e, 0.0), X)
+        beta = np.linalg.solve(A_cells, g_cells[..., None])[..., 0]                      # (m, 3)
         dev = np.where(inside, (e - beta @ X.T) ** 2, np.inf)
         prior = lam * (beta[:, 1] ** 2 + beta[:, 2] ** 2)
         dz = beta[:, 0]
@@ -186,7 +190,7 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     b = int(np.argmin(sse))
     t = np.array([ox[b], oy[b], -dz[b]])
     # the fitted tilt is what the cloud has; the Gauss-Newton tilt is the correction applied to it
-    psi = -np.array([beta[b, 1], beta[b, 2]]) if tilt else np.zeros(2)
+    psi = -beta[b, 1:] if fit_tilt else np.zeros(2)
     # grid posterior: the cost surface of a canyon is a long valley along its axis with several
     # dips; its spread (not the local curvature of one dip) is the horizontal uncertainty
     s2_grid = sse[b] / max(keep - 3, 1)
@@ -197,28 +201,27 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     d = np.stack([ox - mean_g[0], oy - mean_g[1]], axis=1)
     cov_grid = np.einsum("m,mi,mj->ij", wg, d, d) + np.eye(2) * step**2 / 12.0
     # 2. Gauss-Newton (Huber IRLS) on the translation, and the tilt if fitted
-    npar = 5 if tilt else 3
+    # (the tilt as in the coarse search: it moves heights only, its horizontal share is the translation's)
+    npar = 5 if fit_tilt else 3
     w = np.ones(n)
-    X5 = np.zeros((n, npar))
+    Jt = np.zeros((n, npar))
+    A = np.zeros((npar, npar))
     r = np.zeros(n)
     ok = np.zeros(n, bool)
-    lam = 0.0
-    # the tilt as in the coarse search: it moves heights only (its horizontal share is the translation's)
-    ramp = np.stack([lever[:, 1], -lever[:, 0]], axis=1)
     for _ in range(iterations):
         zs, gx, gy = dem.sample(pts[:, 0] + t[0], pts[:, 1] + t[1])
         ok = np.isfinite(zs)
         if ok.sum() < min_points:
             return _fail(f"only {int(ok.sum())} points on the DEM after the fit", n)
         J = np.stack([-np.where(ok, gx, 0.0), -np.where(ok, gy, 0.0), np.ones(n)], axis=1)
-        X5 = np.concatenate([J, ramp], axis=1) if tilt else J
-        r = np.where(ok, pts[:, 2] + t[2] - zs, 0.0) + (X5[:, 3:] @ psi if tilt else 0.0)
+        Jt = np.concatenate([J, ramp], axis=1) if fit_tilt else J
+        r = np.where(ok, pts[:, 2] + t[2] - zs, 0.0) + (ramp @ psi if fit_tilt else 0.0)
         scale = 1.4826 * float(np.median(np.abs(r[ok] - np.median(r[ok])))) + 1e-3
         a = np.abs(r) / (huber_k * scale)
         w = np.where(ok, np.where(a <= 1.0, 1.0, 1.0 / np.maximum(a, 1e-12)), 0.0)
-        A = (X5 * w[:, None]).T @ X5
-        g = (X5 * w[:, None]).T @ r
-        if tilt:
+        A = (Jt * w[:, None]).T @ Jt
+        g = (Jt * w[:, None]).T @ r
+        if fit_tilt:
             lam = scale**2 * infl_g / float(tilt_sigma_rad) ** 2
             A[3:, 3:] += lam * np.eye(2)
             g[3:] += lam * psi
@@ -227,13 +230,11 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         except np.linalg.LinAlgError:
             return _fail("singular normal equations", n)
         t = t + step_p[:3]
-        if tilt:
+        if fit_tilt:
             psi = psi + step_p[3:]
         if np.linalg.norm(step_p[:3]) < 1e-3:
             break
-    A = (X5 * w[:, None]).T @ X5
-    if tilt:
-        A[3:, 3:] += lam * np.eye(2)
+    # A is the normal matrix of the last iteration (its weights and rows are not updated after the step)
     dof = max(float(w.sum()) - npar, 1.0)
     s2 = float(np.sum(w * r**2) / dof)
     cells = np.unique(np.floor(pts[ok, :2] / dem.correlation_m).astype(np.int64), axis=0)
@@ -251,10 +252,6 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         t[2] = -float(dz[b])
         cov[:2, :2] = cov_grid
         cov[:2, 2] = cov[2, :2] = 0.0
-    if tilt:
-        # the translation's answer to an attitude error, with the tilt in the fit absorbing its share
-        B = np.einsum("n,ni,nj->ij", w, X5, np.cross(lever, X5[:, :3]))
-        Mth = np.linalg.solve(A, B)[:3]
-    else:
-        Mth = translation_attitude_jacobian(X5, w, lever)
+    # with the tilt in the fit, it absorbs its share of an attitude error
+    Mth = translation_attitude_jacobian(Jt, w, lever, A)
     return DemFix(True, t, cov, Mth, int(ok.sum()), float(np.sqrt(s2)))

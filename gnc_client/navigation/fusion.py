@@ -694,8 +694,9 @@ class TerrainRelativeNavigator:
         c = st.position_m + Rsb @ T[:3, 3]
         pts = np.asarray(points_sensor_m, float).reshape(-1, 3) @ R_ss.T + c
         sig = float(np.sqrt(np.max(np.linalg.eigvalsh(st.position_covariance[:2, :2]))))
-        tilt = float(np.sqrt(np.max(np.linalg.eigvalsh(st.attitude_covariance)))) if self.config.dem_fix_tilt else 0.0
-        fix = match_cloud(pts, st.position_m, self.dem, sig, n_sigma=self.config.dem_fix_n_sigma, tilt_sigma_rad=tilt)
+        tilt_sigma_rad = float(np.sqrt(np.max(np.linalg.eigvalsh(st.attitude_covariance)))) if self.config.dem_fix_tilt else 0.0
+        fix = match_cloud(pts, st.position_m, self.dem, sig, n_sigma=self.config.dem_fix_n_sigma,
+                          tilt_sigma_rad=tilt_sigma_rad)
         if not fix.ok:
             self._event(t_s, "dropout", lid.name + ".dem", fix.reason)
             return None

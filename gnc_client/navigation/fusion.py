@@ -157,8 +157,11 @@ class NavigatorConfig:
     # Measured on the default scene with true poses: the fit's own sigma (0.2-0.4 m) is 10-30x too
     # small along the canyon axis (errors up to ~15 m, correlated over tens of seconds, where the
     # terrain hardly changes along the axis) and z carries a steady -0.6 m bias (stereo-DEM
-    # smoothing vs nearest Lidar returns): floor the fix's sigma at these values.
-    dem_fix_floor_xy_m: float = 6.0
+    # smoothing vs nearest Lidar returns): floor the fix's sigma at these values.  The xy floor
+    # was 6 m before the fit took the cloud's tilt (dem_fix_tilt); with it, seed 3951233564's
+    # fixes above 500 m were 2.5 m off against 5-6 m sigmas (NEES median 1.8), and 4 m took its
+    # NEES inside the band from 40 % to 89 % of the flight.
+    dem_fix_floor_xy_m: float = 4.0
     dem_fix_floor_z_m: float = 0.8
     # ... and because those errors are correlated over tens of seconds, averaging consecutive fixes
     # as if independent made the position sigma collapse (3 m sigma with 12 m error along the canyon
@@ -169,7 +172,11 @@ class NavigatorConfig:
     dem_fix_bias_tau_s: float = 20.0
     dem_fix_white_xy_m: float = 2.0
     dem_fix_white_z_m: float = 0.3
-    dem_fix_tilt: bool = True               # fit the cloud's tilt too (dem_match "Tilt"), prior = attitude sigma
+    dem_fix_tilt: bool = True               # fit the cloud's tilt too (dem_match "Tilt")
+    # The tilt's ridge prior is this times the filter's attitude sigma.  With the attitude sigma
+    # itself, a fix every 2 s re-used the filter's attitude knowledge as if new: low in the
+    # descent the attitude became over-confident (seed 3951233564: median NEES 79 below 50 m).
+    dem_fix_tilt_prior_scale: float = 3.0
     dem_fix_max_rejects: int = 3            # consecutive gate failures before the position is widened
     # Low in the descent the cloud covers a few DEM cells (a 20 deg Lidar at 100 m: 9 cells of 4 m),
     # where a horizontal registration on a 1 m-noisy DEM is a guess: on the 10-run default campaign
@@ -694,7 +701,9 @@ class TerrainRelativeNavigator:
         c = st.position_m + Rsb @ T[:3, 3]
         pts = np.asarray(points_sensor_m, float).reshape(-1, 3) @ R_ss.T + c
         sig = float(np.sqrt(np.max(np.linalg.eigvalsh(st.position_covariance[:2, :2]))))
-        tilt_sigma_rad = float(np.sqrt(np.max(np.linalg.eigvalsh(st.attitude_covariance)))) if self.config.dem_fix_tilt else 0.0
+        tilt_sigma_rad = (self.config.dem_fix_tilt_prior_scale
+                          * float(np.sqrt(np.max(np.linalg.eigvalsh(st.attitude_covariance))))
+                          if self.config.dem_fix_tilt else 0.0)
         fix = match_cloud(pts, st.position_m, self.dem, sig, n_sigma=self.config.dem_fix_n_sigma,
                           tilt_sigma_rad=tilt_sigma_rad)
         if not fix.ok:

@@ -154,6 +154,9 @@ class Temperature:
     stripe_half_width_m: float = spec(150.0, lo=0.1, hi=10000.0, doc="half width of the warm zone")
     vent_K: float = spec(200.0, lo=10.0, hi=400.0, doc="peak at a vent hot spot")
     vent_radius_m: float = spec(30.0, lo=0.1, hi=5000.0, doc="hot-spot radius (Gaussian sigma)")
+    fissure_contrast: float = spec(0.0, lo=0.0, hi=1.0, rec=(0.0, 0.4),
+                                   doc="relative std of the fracture-network texture on the warm excess")
+    solar_heating: bool = spec(False, doc="add absorbed sunlight by radiative balance (no thermal inertia)")
 
 
 @dataclass(frozen=True)

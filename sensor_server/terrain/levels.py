@@ -441,6 +441,7 @@ def build_terrain(scene, progress: bool = False) -> NestedTerrain:
 
     # -- layers ------------------------------------------------------------
     key = int(subsystem_rng(scene.seed, "terrain.albedo").integers(0, 2**63 - 1))
+    temperature_key = int(subsystem_rng(scene.seed, "terrain.temperature").integers(0, 2**63 - 1))
     levels = []
     for i, g in enumerate(geoms):
         t0 = time.perf_counter()
@@ -450,7 +451,8 @@ def build_terrain(scene, progress: bool = False) -> NestedTerrain:
         mat = material_layer(sl, mask, T.materials.ice_slope_deg)
         del sl, mask
         alb = albedo_layer(mat, g.x_m, g.y_m, g.spacing_m, T.materials, key)
-        temp = temperature_layer(scene, g.x_m, g.y_m)
+        temp = temperature_layer(scene, g.x_m, g.y_m, height_m=h, spacing_m=g.spacing_m, albedo=alb,
+                                 noise_key=temperature_key)
         levels.append(TerrainLevel(g.name, g.spacing_m, tuple(float(v) for v in g.origin_m), h, alb, mat, temp))
         timings[f"layers_{g.name}"] = time.perf_counter() - t0
         tick(1, f"{g.name}: layers")

@@ -12,6 +12,7 @@ from scipy import integrate
 from scenes.schema import SceneError, SceneWarning, load_scene
 from sensor_server.terrain import MATERIAL_BLOCK, build_terrain, terrain_digest
 from sensor_server.terrain import blocks as B
+from sensor_server.terrain import layers
 from sensor_server.terrain.canyon import across_axis_m, canyon_features, canyon_height_grid, canyon_height_m, canyon_profile_m
 from sensor_server.terrain.erosion import thermal_erosion
 from sensor_server.terrain.fractal import (HURST_MAX_EFFECTIVE, diamond_square, ds_parameters, increment_sigma_m,
@@ -397,6 +398,77 @@ def test_layers_materials_albedo_temperature(small, small_terrain):
     axis = t.layer_at("temperature_K", np.array([0.0]), np.array([400.0]))[0]
     assert axis == pytest.approx(Tc.stripe_K, abs=0.5)
     assert t.plume_sources_m[0, 2] == pytest.approx(t.height_m(*vent.position_m), abs=1e-9)
+
+
+def test_solar_heating_is_the_radiative_balance_of_a_tilted_plane(small):
+    # a plane facing the sun, checked against eps sigma T^4 = eps sigma T_endo^4 + (1 - A) S cos i
+    scene = dataclasses.replace(with_terrain(small, base="flat", temperature={"solar_heating": True,
+                                                                          "fissure_contrast": 0.0}), plumes=())
+    Tc, ill = scene.terrain.temperature, scene.illumination
+    az, el = math.radians(ill.sun_azimuth_deg), math.radians(ill.sun_elevation_deg)
+    sun = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
+    x = np.arange(0.0, 50.0, 0.5)
+    y = np.arange(0.0, 40.0, 0.5)
+    X, Y = np.meshgrid(x, y)
+    for tilt_deg, albedo in [(0.0, 0.95), (20.0, 0.95), (35.0, 0.6), (70.0, 0.8)]:
+        # downhill away from the sun: the plane's normal leans toward it
+        g = -math.tan(math.radians(tilt_deg)) * sun[:2] / np.linalg.norm(sun[:2])
+        h = (g[0] * X + g[1] * Y).astype(np.float32)
+        A = np.full(h.shape, albedo, np.float32)
+        T = layers.temperature_layer(scene, x, y, height_m=h, spacing_m=0.5, albedo=A)
+        n = np.array([-g[0], -g[1], 1.0]) / math.sqrt(1.0 + g @ g)
+        cos_i = max(float(n @ sun), 0.0)
+        eps = scene.sensors.thermal.emissivity
+        expect = (Tc.background_K**4 + (1 - albedo) * ill.solar_irradiance_W_per_m2 * cos_i
+                  / (eps * layers.STEFAN_BOLTZMANN_W_PER_M2_K4)) ** 0.25
+        inner = T[2:-2, 2:-2]
+        np.testing.assert_allclose(inner, expect, atol=0.01)    # kelvin
+    assert expect > Tc.background_K + 10.0      # a dark 70 deg wall facing the sun is warm
+    # the sun below the 70 deg wall's own horizon (cos i = 0.24 - 0.33 < 0): no heating at all
+    dark = dataclasses.replace(scene, illumination=dataclasses.replace(ill, sun_elevation_deg=-75.0))
+    T = layers.temperature_layer(dark, x, y, height_m=h, spacing_m=0.5, albedo=A)
+    np.testing.assert_allclose(T, Tc.background_K, atol=1e-4)
+    with pytest.raises(ValueError, match="solar_heating needs"):
+        layers.temperature_layer(scene, x, y)
+
+
+def test_fissure_contrast_textures_the_warm_excess_only(small):
+    off = small.terrain.temperature
+    scene = with_terrain(small, temperature={"fissure_contrast": 0.25, "solar_heating": False,
+                                             "vent_K": 400.0})
+    x = np.arange(-200.0, 200.0, 2.0)
+    y = np.arange(-3000.0, 3000.0, 2.0)   # 6 km along the stripe: a hundred of the 64 m octave's lattice cells
+    smooth = layers.temperature_layer(small, x, y)
+    tex = layers.temperature_layer(scene, x, y, spacing_m=2.0, noise_key=7)
+    ex0 = smooth.astype(np.float64) - off.background_K
+    ex1 = tex.astype(np.float64) - off.background_K
+    warm = ex0 > 0.5 * (off.stripe_K - off.background_K)
+    ratio = ex1[warm] / ex0[warm]
+    assert abs(np.mean(ratio) - 1.0) < 0.05
+    assert 0.15 < np.std(ratio) < 0.35                 # the relative std asked for, give or take the noise's
+    cold = ex0 < 1e-3
+    np.testing.assert_allclose(ex1[cold], ex0[cold], atol=1e-3)
+    # a function of position: a finer grid over the same ground has the same values at shared nodes
+    part = layers.temperature_layer(scene, x[:150], y[1400:1600], spacing_m=2.0, noise_key=7)
+    np.testing.assert_array_equal(part, tex[1400:1600, :150])
+    other = layers.temperature_layer(scene, x, y, spacing_m=2.0, noise_key=8)
+    assert np.max(np.abs(other - tex)) > 5.0                          # kelvin: the key matters
+    with pytest.raises(ValueError, match="fissure_contrast needs spacing_m"):
+        layers.temperature_layer(scene, x, y)
+
+
+def test_default_scene_thermal_texture_is_trackable():
+    # the default scene's warm zone carries texture well above the thermal camera's NETD
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SceneWarning)
+        scene = load_scene("scenes/baghdad_sulcus.toml")
+    Tc = scene.terrain.temperature
+    assert Tc.fissure_contrast > 0 and Tc.solar_heating
+    x = np.arange(-100.0, 100.0, 0.25)
+    y = np.arange(-100.0, 100.0, 0.25)
+    T = layers.temperature_layer(scene, x, y, height_m=np.zeros((len(y), len(x)), np.float32), spacing_m=0.25,
+                            albedo=np.full((len(y), len(x)), 0.95, np.float32), noise_key=1)
+    assert np.std(T) > 20 * scene.sensors.thermal.netd_K
 
 
 def test_ground_truth_slope_roughness_hazard_against_brute_force(small):

@@ -60,6 +60,30 @@ class LoopError(RuntimeError):
     """The loop cannot go on (e.g. the server went away)."""
 
 
+def hda_dither_offsets_rad(range_m: float, fov_rad: float, beams_across: int, map_cell_m: float,
+                           k_max: int) -> np.ndarray:
+    """(k*k, 2) gimbal offsets (about the sensor's x, y) of an HDA Lidar mosaic, 1/k of a beam apart.
+
+    k is the smallest that brings the mosaic's beam spacing at ``range_m`` under the map cell's
+    diagonal, so that most cells of a footprint are measured (the plane fit needs half of them),
+    capped at ``k_max``. At 500 m one scan of the default 128 x 128, 20 deg flash Lidar spaces its
+    beams 1.4 m apart: fewer than half of a 2 m footprint's 0.5 m cells get a point.
+    """
+    beam_rad = fov_rad / beams_across
+    k = int(np.clip(math.ceil(range_m * beam_rad / (math.sqrt(2.0) * map_cell_m)), 1, k_max))
+    steps = (np.arange(k) - 0.5 * (k - 1)) / k * beam_rad
+    ox, oy = np.meshgrid(steps, steps)
+    return np.column_stack([ox.ravel(), oy.ravel()])
+
+
+def _rotation_about_x_then_y(angle_x_rad: float, angle_y_rad: float) -> np.ndarray:
+    """R_x(angle_x) @ R_y(angle_y): tilts a +z boresight by the two angles."""
+    cx, sx = math.cos(angle_x_rad), math.sin(angle_x_rad)
+    cy, sy = math.cos(angle_y_rad), math.sin(angle_y_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, cx, -sx], [0.0, sx, cx]]) @ np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0],
+                                                                                    [-sy, 0.0, cy]])
+
+
 @dataclass(frozen=True)
 class Mounts:
     """T_body_sensor of each sensor, from the scene."""
@@ -470,22 +494,31 @@ class LandingSimulation:
         x = np.cross(z, [0.0, 0.0, 1.0])
         x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
         R_scene_sensor = np.column_stack([x, np.cross(z, x), z])
-        T_body_gimbal = np.eye(4)
-        T_body_gimbal[:3, :3] = quat_to_matrix(est.attitude_wxyz).T @ R_scene_sensor
-        T_body_gimbal[:3, 3] = mount[:3, 3]
-        T_true = truth_T_scene_sensor(st.truth, T_body_gimbal)
-        st.request_id += 1
-        try:
-            with _Timer(st, "sensor.lidar_hda"):
-                frame = self.link.capture("lidar", st.request_id, st.t_s, T_true)
-        except RemoteError as exc:
-            self.event("dropout", sensor="lidar_hda", reason=f"server error {exc.code}: {exc.message}")
-            return
-        if frame.points_m is None or not len(frame.points_m):
-            return
-        T_est = self.nav.T_scene_sensor(est, "lidar") @ invert_transform(mount) @ T_body_gimbal
-        self._hda_scans.append(transform_points(T_est, np.asarray(frame.points_m, dtype=float)))
-        del self._hda_scans[:-3]
+        R_body_scene = quat_to_matrix(est.attitude_wxyz).T
+        T_scene_est_body = self.nav.T_scene_sensor(est, "lidar") @ invert_transform(mount)
+        clouds = []
+        lid = self.scene.sensors.lidar
+        offsets_rad = hda_dither_offsets_rad(rng, math.radians(lid.fov_deg), max(lid.width_px, lid.height_px),
+                                             self.scene.hda.map_cell_m, self.scene.hda.scan_dither_max)
+        for offset_rad in offsets_rad:
+            # a sub-beam offset of the gimbal (ALHAT's HDS mosaics its flash-Lidar frames the same way)
+            T_body_gimbal = np.eye(4)
+            T_body_gimbal[:3, :3] = R_body_scene @ R_scene_sensor @ _rotation_about_x_then_y(*offset_rad)
+            T_body_gimbal[:3, 3] = mount[:3, 3]
+            T_true = truth_T_scene_sensor(st.truth, T_body_gimbal)
+            st.request_id += 1
+            try:
+                with _Timer(st, "sensor.lidar_hda"):
+                    frame = self.link.capture("lidar", st.request_id, st.t_s, T_true)
+            except RemoteError as exc:
+                self.event("dropout", sensor="lidar_hda", reason=f"server error {exc.code}: {exc.message}")
+                continue
+            if frame.points_m is None or not len(frame.points_m):
+                continue
+            clouds.append(transform_points(T_scene_est_body @ T_body_gimbal, np.asarray(frame.points_m, dtype=float)))
+        if clouds:
+            self._hda_scans.append(np.concatenate(clouds))
+            del self._hda_scans[:-3]
 
     def _record_maps(self, maps, grid, decision) -> None:
         if self.recorder.out_dir is None:

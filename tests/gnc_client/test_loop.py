@@ -5,11 +5,14 @@ over loopback sockets; only the number of ticks is cut to keep this fast.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from gnc_client.embedded_server import ServerAddress
-from gnc_client.loop import LandingSimulation, SensorLink, touchdown_truth
+from gnc_client import hazard as hda
+from gnc_client.loop import LandingSimulation, SensorLink, hda_dither_offsets_rad, touchdown_truth
 from scenes.schema import SCENES_DIR, load_scene
 from sensor_server.app import build_backends
 from sensor_server.daemon import start_in_thread
@@ -97,3 +100,44 @@ def test_plan_overran_flags_only_far_longer_plans():
     assert not plan_overran(25.0, 11.0)       # a re-plan a little longer than what was left
     assert not plan_overran(30.0, 5.0)        # under 30 s more
     assert not plan_overran(100.0, 40.0)      # under 3x
+
+
+def test_hda_dither_offsets_tile_one_beam():
+    beam = np.radians(20.0) / 128
+    for range_m, k in [(100.0, 1), (300.0, 2), (500.0, 2), (800.0, 3), (2000.0, 3)]:
+        off = hda_dither_offsets_rad(range_m, np.radians(20.0), 128, 0.5, 3)
+        assert len(off) == k * k, range_m
+        # centred, 1/k of a beam apart on both axes, so k x k scans tile one beam's cell
+        np.testing.assert_allclose(off.mean(axis=0), 0.0, atol=1e-15)
+        steps = np.unique(np.round(off[:, 0] / beam * k, 9))
+        if k > 1:
+            np.testing.assert_allclose(np.diff(steps), 1.0)
+        if k < 3:   # below the cap the mosaic's spacing is under the 0.5 m cell's diagonal
+            assert range_m * beam / k <= np.sqrt(2) * 0.5
+    assert len(hda_dither_offsets_rad(800.0, np.radians(20.0), 128, 0.5, 1)) == 1
+
+
+def test_hda_mosaic_fills_the_footprint_cells_a_single_scan_misses(server):
+    # test_small: a 32 x 32 Lidar 300 m up spaces its beams 3.3 m apart on a 0.5 m map
+    scene = load_scene(SCENE)
+    filled = {}
+    for k_max in (1, 3):
+        sc = dataclasses.replace(scene, hda=dataclasses.replace(scene.hda, scan_dither_max=k_max))
+        link = SensorLink(server)
+        try:
+            sim = LandingSimulation(sc, link, seed=5)
+            sim.reset()
+            sim._hda_scans.clear()
+            sim._hda_scan(sim.nav.estimate())
+            cloud = sim._hda_scans[-1]
+            grid = hda.GridSpec.centred(sim.state.target_m[:2], 0.5, (64, 64))
+            elev, count = hda.grid_points(cloud, grid)
+            filled[k_max] = (int(np.sum(count > 0)), elev)
+        finally:
+            link.close()
+    n1, e1 = filled[1]
+    n3, e3 = filled[3]
+    assert n3 >= 5 * max(n1, 1), (n1, n3)
+    both = np.isfinite(e1) & np.isfinite(e3)
+    if both.any():   # the extra scans see the same ground
+        assert np.median(np.abs(e1[both] - e3[both])) < 0.3

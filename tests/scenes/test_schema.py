@@ -122,7 +122,7 @@ def test_every_key_carries_a_unit_or_is_dimensionless():
         "enabled", "auto_exposure", "quantum_efficiency", "bits", "supersample", "shadows", "emissivity",
         "mode", "subrays", "return_mode", "dropout_probability", "intervals", "discretization", "detector",
         "max_landmarks", "use_camera", "use_thermal", "use_lidar", "map_relative", "map_cells",
-        "retarget_margin", "camera_variance_max", "thermal_variance_max", "plan_thrust_max_fraction", "fill_light_fraction", "mount", "shadow_map_px",
+        "retarget_margin", "scan_dither_max", "camera_variance_max", "thermal_variance_max", "plan_thrust_max_fraction", "fill_light_fraction", "mount", "shadow_map_px",
     }
     for line in describe_keys():
         key = line.split(":")[0].split(".")[-1].replace("[]", "")

@@ -144,7 +144,8 @@ class NavigationBlock:
             gyro_bias_rw_rad_per_s2_sqrt_hz=max(imu.gyro_bias_random_walk_rad_per_s2_per_sqrt_hz, 1e-10))
         config = NavigatorConfig(filter=E.FilterConfig(
             imu_noise=noise, max_landmarks=nav_cfg.max_landmarks,
-            omega_scene_rad_per_s=tuple(float(w) for w in gravity.rotation_rate_scene_rad_per_s)))
+            omega_scene_rad_per_s=tuple(float(w) for w in gravity.rotation_rate_scene_rad_per_s)),
+            lidar_landmarks=nav_cfg.lidar_landmarks)
         features = FT.FeatureConfig(detector=nav_cfg.detector)
         cameras = []
         sensors = {}

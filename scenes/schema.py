@@ -348,6 +348,7 @@ class Navigation:
     orbital_map_spacing_m: float = spec(4.0, lo=0.1, hi=1000.0)
     orbital_sun_azimuth_deg: float = spec(120.0, lo=-360.0, hi=360.0, doc="illumination of the prior map")
     orbital_sun_elevation_deg: float = spec(25.0, lo=-90.0, hi=90.0)
+    lidar_landmarks: bool = spec(False, doc="also track features of the Lidar elevation image as 3-D landmarks")
     mode: str = spec("slam", choices=("slam", "imu_only"),
                      doc="imu_only: dead reckoning from the initial estimate (no sensor aiding), for comparison")
 

@@ -182,29 +182,39 @@ class HazardMaps:
 def rasterise_disks(centres_xy_m: np.ndarray, radii_m: np.ndarray, grid: GridSpec) -> np.ndarray:
     """Boolean map of the cells whose centre lies inside any of the given disks.
 
-    All disks at once: every disk gets the same square of candidate cell
-    offsets (side set by the largest radius); out-of-disk and out-of-map
-    candidates are masked away.
+    Each disk is cut into the map rows it covers; on each row it covers one run of columns,
+    found in closed form, and the runs are painted with a difference array. The cost is the
+    number of (disk, row) pairs, at most disks x rows: a thermal anomaly seen from 1600 m can
+    be a disk hundreds of metres across, and a square of candidate cells per disk set by the
+    largest radius took 8 s for 170 of them.
     """
     ny, nx = grid.shape
-    out = np.zeros(ny * nx, dtype=bool)
     c = np.asarray(centres_xy_m, dtype=float).reshape(-1, 2) if np.size(centres_xy_m) else np.zeros((0, 2))
     r = np.asarray(radii_m, dtype=float).reshape(-1)
     if c.shape[0] == 0:
-        return out.reshape(ny, nx)
+        return np.zeros((ny, nx), dtype=bool)
     if r.shape[0] != c.shape[0]:
         raise ValueError(f"rasterise_disks: {c.shape[0]} centres but {r.shape[0]} radii")
-    rc = int(np.ceil(r.max() / grid.cell_m)) + 1
-    off = np.arange(-rc, rc + 1)
-    row0, col0, _ = grid.cell_of(c)
-    rows = row0[:, None, None] + off[None, :, None]
-    cols = col0[:, None, None] + off[None, None, :]
-    rows, cols = np.broadcast_arrays(rows, cols)
-    centre = grid.centre_of(rows, cols)
-    d2 = ((centre - c[:, None, None, :]) ** 2).sum(-1)
-    hit = (d2 <= (r[:, None, None] ** 2)) & (rows >= 0) & (rows < ny) & (cols >= 0) & (cols < nx)
-    out[(rows * nx + cols)[hit]] = True
-    return out.reshape(ny, nx)
+    keep = np.all(np.isfinite(c), axis=1) & np.isfinite(r) & (r >= 0)
+    c, r = c[keep], r[keep]
+    x0, y0 = grid.origin_m
+    cm = grid.cell_m
+    # rows whose centre y0 + (row + 0.5) cm is within r of the disk's centre
+    row_lo = np.maximum(np.ceil((c[:, 1] - r - y0) / cm - 0.5), 0).astype(np.int64)
+    row_hi = np.minimum(np.floor((c[:, 1] + r - y0) / cm - 0.5), ny - 1).astype(np.int64)
+    n_rows = np.maximum(row_hi - row_lo + 1, 0)
+    disk = np.repeat(np.arange(len(r)), n_rows)
+    first = np.cumsum(n_rows) - n_rows
+    row = row_lo[disk] + (np.arange(disk.size) - first[disk])
+    dy = y0 + (row + 0.5) * cm - c[disk, 1]
+    half = np.sqrt(np.maximum(r[disk] ** 2 - dy * dy, 0.0))
+    col_lo = np.maximum(np.ceil((c[disk, 0] - half - x0) / cm - 0.5), 0).astype(np.int64)
+    col_hi = np.minimum(np.floor((c[disk, 0] + half - x0) / cm - 0.5), nx - 1).astype(np.int64)
+    run = col_lo <= col_hi
+    diff = np.zeros((ny, nx + 1), dtype=np.int32)
+    np.add.at(diff, (row[run], col_lo[run]), 1)
+    np.add.at(diff, (row[run], col_hi[run] + 1), -1)
+    return np.cumsum(diff[:, :nx], axis=1) > 0
 
 
 def footprint_fraction(mask: np.ndarray, cell_m: float, footprint_radius_m: float) -> np.ndarray:

@@ -121,7 +121,7 @@ def test_every_key_carries_a_unit_or_is_dimensionless():
         "block_albedo", "albedo_noise", "upper_flank_fraction", "floor_ridge_count", "dome_count", "levels",
         "enabled", "auto_exposure", "quantum_efficiency", "bits", "supersample", "shadows", "emissivity",
         "mode", "subrays", "return_mode", "dropout_probability", "intervals", "discretization", "detector",
-        "max_landmarks", "use_camera", "use_thermal", "use_lidar", "map_relative", "map_cells",
+        "max_landmarks", "use_camera", "use_thermal", "use_lidar", "lidar_landmarks", "map_relative", "map_cells",
         "retarget_margin", "fissure_contrast", "solar_heating", "scan_dither_max", "camera_variance_max",
         "thermal_variance_max", "plan_thrust_max_fraction", "fill_light_fraction", "mount", "shadow_map_px",
     }

@@ -99,3 +99,53 @@ def test_thermal_noise_is_netd_times_dLdT_and_deterministic(vent_terrain):
     assert abs(np.std(f1 - clean) / nedl - 1) < 0.10
     a.close()
     b.close()
+
+
+def _orb_inliers(a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
+    """ORB (fastThreshold 5) + ratio test + RANSAC homography between two radiance frames."""
+    import cv2
+
+    def u8(img):
+        lo, hi = np.percentile(img, [1, 99])
+        return np.clip((img - lo) / max(hi - lo, 1e-12) * 255.0, 0, 255).astype(np.uint8)
+
+    orb = cv2.ORB_create(nfeatures=1000, fastThreshold=5)
+    ka, da = orb.detectAndCompute(u8(a), None)
+    kb, db = orb.detectAndCompute(u8(b), None)
+    if da is None or db is None or len(ka) < 8 or len(kb) < 8:
+        return 0, np.zeros((0, 2))
+    pairs = [m[0] for m in cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(da, db, k=2)
+             if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
+    if len(pairs) < 8:
+        return 0, np.zeros((0, 2))
+    pa = np.float32([ka[m.queryIdx].pt for m in pairs])
+    pb = np.float32([kb[m.trainIdx].pt for m in pairs])
+    _, inl = cv2.findHomography(pa, pb, cv2.RANSAC, 2.0)
+    inl = inl.ravel().astype(bool)
+    return int(inl.sum()), (pb - pa)[inl]
+
+
+def test_fissure_texture_gives_the_thermal_camera_trackable_features():
+    # Two nadir frames of test_small's stripe, 150 m up and 6 m apart: the fissure texture gives
+    # ORB features that match with the shift the motion predicts; the smooth stripe gives none.
+    from sensor_server.terrain import build_terrain
+
+    base = scene(width_px=320, height_px=256, fov_deg=30.0)
+    shift_m, alt_m = 6.0, 150.0
+    found = {}
+    for contrast in (0.0, 0.25):
+        T = dataclasses.replace(base.terrain.temperature, fissure_contrast=contrast, solar_heating=True)
+        sc = dataclasses.replace(base, terrain=dataclasses.replace(base.terrain, temperature=T))
+        terrain = build_terrain(sc)
+        th = ThermalBackend(sc, terrain)
+        z = float(terrain.height_m(0.0, 0.0)) + alt_m
+        a = th.capture(0.0, [0.0, 0.0, z], matrix_to_quat(NADIR), 1)["data"]
+        b = th.capture(1.0, [shift_m, 0.0, z], matrix_to_quat(NADIR), 2)["data"]
+        found[contrast] = _orb_inliers(a, b)
+        fx = th.intrinsics.fx_px
+        th.close()
+    n_tex, flow_px = found[0.25]
+    assert n_tex >= 100
+    # moving east by 6 m moves the ground 6 m / 150 m * fx to the left (image u), not along v
+    np.testing.assert_allclose(np.median(flow_px, axis=0), [-shift_m / alt_m * fx, 0.0], atol=1.5)
+    assert found[0.0][0] < n_tex / 5

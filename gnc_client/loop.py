@@ -227,7 +227,10 @@ class LandingSimulation:
         g0 = float(np.linalg.norm(self.gravity_at(self.nominal_target_m)))
         reach = hda.ReachParams.from_lander(0.9 * L.thrust_max_N, L.wet_mass_kg, math.radians(L.pointing_max_deg),
                                             gravity_m_per_s2=g0, shrink=1.0)
-        retarget = hda.RetargetParams(margin=s.hda.retarget_margin, min_clearance_m=s.hda.min_clearance_m)
+        retarget = hda.RetargetParams(margin=s.hda.retarget_margin, min_clearance_m=s.hda.min_clearance_m,
+                                      nominal_target_xy_m=(float(self.nominal_target_m[0]),
+                                                           float(self.nominal_target_m[1])),
+                                      max_divert_m=s.hda.max_divert_m)
         self._hda_params = hda.HdaParams(reach=reach, retarget=retarget,
                                          camera_variance_max=s.hda.camera_variance_max,
                                          thermal_variance_max=s.hda.thermal_variance_max,
@@ -443,7 +446,9 @@ class LandingSimulation:
                         img = img.mean(axis=2)
                     obs[name] = hda.ImageObservation(img, m["fx_px"], m["fy_px"], m["cx_px"], m["cy_px"],
                                                      self.nav.T_scene_sensor(est_f, name))
-        grid = hda.GridSpec.centred(st.target_m[:2], s.hda.map_cell_m, (s.hda.map_cells, s.hda.map_cells))
+        # Centred on the nominal target, not the current one: candidates lie within max_divert_m
+        # of it, and a map that followed each retarget let the choice walk away cycle by cycle.
+        grid = hda.GridSpec.centred(self.nominal_target_m[:2], s.hda.map_cell_m, (s.hda.map_cells, s.hda.map_cells))
         t0 = time.perf_counter()
         try:
             with _Timer(st, "hda"):

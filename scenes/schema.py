@@ -371,6 +371,9 @@ class Hda:
                                           "calibrate with python -m gnc_client.report.hda_calibrate")
     thermal_variance_max: float = spec(4.0, lo=0.0, hi=1e6, lo_open=True,
                                        doc="thermal image-roughness scale, image units^2; see hda_calibrate")
+    max_divert_m: float = spec(40.0, lo=0.0, hi=1e5,
+                               doc="retargets stay within this distance of the nominal target (the landing "
+                                   "requirement's circle less the landing error); the HDA map is centred there")
     scan_dither_max: int = spec(3, lo=1, hi=8,
                                 doc="HDA Lidar mosaic: up to this many x this many scans per cycle, offset by "
                                     "fractions of a beam, where one scan's beams are sparser than the map cells")

@@ -16,7 +16,8 @@ so the centres of the largest good areas win (the "centre of largest area"
 rule of the paper's planned method [46], in place of its "highest goodness"),
 and goodness breaks ties between areas of equal size.  The cap stops a huge
 open plain far away from outbidding a roomy-enough site near the target;
-remaining ties go to the site nearest the current target.  Hysteresis: the current
+remaining ties go to the site nearest the current target.  With ``max_divert_m`` set, only
+cells within that distance of ``nominal_target_xy_m`` are candidates.  Hysteresis: the current
 target is kept while it is still a candidate, unless the best site beats it
 by ``margin`` (relative) and lies more than ``min_move_m`` away.  Every
 decision carries a reason string for the event log; with no candidate at all
@@ -46,6 +47,19 @@ class RetargetParams:
     # The current target already has a G-FOLD plan: its reachability is known
     # from guidance, so only safety (not the ellipse class) can make HDA leave it.
     current_reach_from_guidance: bool = True
+    # Candidates lie within max_divert_m of nominal_target_xy_m (the mission's target): the
+    # landing requirement is a circle about it, and with maps from 800 m up a chain of
+    # retargets, each to the best site of a map centred on the last, walked 109 m away.
+    nominal_target_xy_m: tuple[float, float] | None = None
+    max_divert_m: float = float("inf")
+
+    def __post_init__(self) -> None:
+        if not (self.max_divert_m >= 0):
+            raise ValueError(f"RetargetParams.max_divert_m must be >= 0, got {self.max_divert_m!r}")
+        if self.nominal_target_xy_m is not None and not (
+                len(self.nominal_target_xy_m) == 2 and np.all(np.isfinite(self.nominal_target_xy_m))):
+            raise ValueError(f"RetargetParams.nominal_target_xy_m must be a finite (x, y), "
+                             f"got {self.nominal_target_xy_m!r}")
 
 
 @dataclass(frozen=True)
@@ -69,7 +83,17 @@ def candidate_mask(maps: HazardMaps, params: RetargetParams, use_reach: bool = T
             ok &= np.isfinite(maps.goodness) & (maps.goodness <= params.goodness_max)
     if params.require_lidar:
         ok &= maps.lidar_valid
+    ok &= within_divert(maps, params)
     return ok
+
+
+def within_divert(maps: HazardMaps, params: RetargetParams) -> np.ndarray:
+    """Cells whose centre lies within max_divert_m of the nominal target (all when unset)."""
+    if params.nominal_target_xy_m is None or not np.isfinite(params.max_divert_m):
+        return np.ones(maps.grid.shape, dtype=bool)
+    xs, ys = maps.grid.cell_centres_m()
+    nx, ny = params.nominal_target_xy_m
+    return np.hypot(xs[None, :] - nx, ys[:, None] - ny) <= params.max_divert_m
 
 
 def score_map(maps: HazardMaps, params: RetargetParams,
@@ -100,6 +124,8 @@ def _why_not(maps: HazardMaps, i: int, j: int, params: RetargetParams, clearance
         bits.append(f"reach class {CLASS_NAMES[int(maps.reach_class[i, j])]} (d={maps.reach_distance[i, j]:.2f})")
     if maps.science_excluded[i, j]:
         bits.append("inside a planetary-protection zone")
+    if not within_divert(maps, params)[i, j]:
+        bits.append(f"more than {params.max_divert_m:.0f} m from the nominal target")
     if goodness is None:
         goodness = float(maps.goodness[i, j])
     if not (np.isfinite(goodness) and goodness <= params.goodness_max):
@@ -149,7 +175,10 @@ def select_target(maps: HazardMaps, current_target_m, params: RetargetParams = R
         else:
             n_safe = int(np.sum(maps.safety_valid & (np.nan_to_num(maps.safety) >= params.safety_min)))
             n_reach = int(np.sum(maps.reach_class == R))
-            why = f"no cell is safe, reachable and good ({n_safe} safe cells, {n_reach} reachable cells)"
+            why = f"no cell is safe, reachable and good ({n_safe} safe cells, {n_reach} reachable cells"
+            if np.isfinite(params.max_divert_m) and params.nominal_target_xy_m is not None:
+                why += f", {int(np.sum(within_divert(maps, params)))} cells within the divert limit"
+            why += ")"
         return keep(f"no safe site known: {why}; keeping current target", False)
 
     # Best site: highest score; ties go to the site nearest the current target.

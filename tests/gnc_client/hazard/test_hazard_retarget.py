@@ -49,6 +49,30 @@ def test_picks_centre_of_largest_safe_disk():
     assert dec.clearance_m == pytest.approx(7.0, abs=2 * GRID.cell_m)  # EDT to cell centres, minus half a cell
 
 
+def test_divert_limit_keeps_the_choice_near_the_nominal_target():
+    # the largest disk is 14 m from the nominal target (0, 0); a smaller one is 8 m from it
+    safe = _disks(GRID, [(14.0, 0.0, 7.0), (-8.0, 0.0, 4.0)])
+    m = _maps(GRID, safe)
+    free = select_target(m, [0.0, 15.0, 0.0])
+    assert np.hypot(free.target_m[0] - 14.0, free.target_m[1]) <= GRID.cell_m
+    limited = RetargetParams(nominal_target_xy_m=(0.0, 0.0), max_divert_m=12.0)
+    dec = select_target(m, [0.0, 15.0, 0.0], limited)
+    assert dec.changed and np.hypot(*dec.target_m[:2]) <= 12.0
+    assert np.hypot(dec.target_m[0] + 8.0, dec.target_m[1]) <= GRID.cell_m
+    # a safe current target beyond the limit is left, and the reason says why
+    wide = _maps(GRID, np.ones(GRID.shape, dtype=bool))
+    dec = select_target(wide, [20.0, 0.0, 0.0], limited)
+    assert dec.changed and "more than 12 m from the nominal target" in dec.reason
+    assert np.hypot(*dec.target_m[:2]) <= 12.0
+    # nothing within the limit: no safe site known, and the count of cells inside it is reported
+    far = select_target(_maps(GRID, _disks(GRID, [(18.0, 0.0, 5.0)])), [18.0, 0.0, 0.0], limited)
+    assert not far.safe_site_known and "within the divert limit" in far.reason
+    with pytest.raises(ValueError, match="max_divert_m"):
+        RetargetParams(max_divert_m=-1.0)
+    with pytest.raises(ValueError, match="nominal_target_xy_m"):
+        RetargetParams(nominal_target_xy_m=(0.0, float("nan")))
+
+
 def test_hysteresis_keeps_a_safe_target_and_leaves_an_unsafe_one():
     safe = _disks(GRID, [(-12.0, 0.0, 6.0), (12.0, 0.0, 6.5)])
     m = _maps(GRID, safe)

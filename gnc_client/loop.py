@@ -695,7 +695,7 @@ class LandingSimulation:
             versions=versions(), failure_reason=st.failure_reason, target_m=st.target_m.tolist(),
             nominal_target_m=self.nominal_target_m.tolist(), deadline_misses=st.deadline_misses,
             touchdown_vertical_speed_m_per_s=vert, touchdown_horizontal_speed_m_per_s=horiz,
-            map_fixes=self.nav.map_fixes,
+            map_fixes=self.nav.map_fixes, nav_updates=self.nav.update_counts(),
             block_wall_s={k: round(v, 3) for k, v in sorted(st.block_wall_s.items())},
             sim_to_wall_ratio_per_block={k: (float(st.t_s - s.initial_state.t_s) / v if v > 0 else None)
                                          for k, v in sorted(st.block_wall_s.items())},

@@ -86,6 +86,10 @@ class NavigationBlock:
         self.descent_sun_scene: np.ndarray | None = None
         self.fill_light_fraction = 0.01
 
+    def update_counts(self) -> dict[str, dict[str, int]]:
+        """Accepted / gate-rejected observations by source (TerrainRelativeNavigator.update_counts)."""
+        return self.navigator.update_counts()
+
     def attach_prior_map(self, prior) -> None:
         """Use a :class:`gnc_client.client.PriorMap` (rows south to north) for fixes and the altimeter."""
         from .navigation.map_relative import OrbitalMap, relit_map

@@ -688,6 +688,36 @@ class TerrainRelativeNavigator:
         self.reports.append(rep)
         return rep
 
+    def update_counts(self) -> dict[str, dict[str, int]]:
+        """Accepted and gate-rejected observations so far, by source.
+
+        Landmark observations are counted by the sensor whose track made the landmark (each
+        ledger has its own id range), so a Lidar range to a camera landmark counts for that
+        camera; the others by kind (altimeter, dem_fix, velocity, position_fix).
+        """
+        bases = sorted((led.id_base, name) for name, led in self.ledgers.items())
+        out: dict[str, dict[str, int]] = {}
+
+        def add(source: str, key: str, n: int) -> None:
+            if n:
+                d = out.setdefault(source, {"accepted": 0, "rejected": 0})
+                d[key] += int(n)
+
+        starts = np.array([b for b, _ in bases], dtype=np.int64)
+        for rep in self.reports:
+            if rep.kind in ("pinhole", "lidar_point"):
+                for key, ids in (("accepted", rep.accepted_ids), ("rejected", rep.rejected_ids)):
+                    ids = np.asarray(ids, dtype=np.int64)
+                    if ids.size == 0 or starts.size == 0:
+                        continue
+                    which = np.searchsorted(starts, ids, side="right") - 1
+                    for k in np.unique(which[which >= 0]):
+                        add(bases[int(k)][1], key, int(np.sum(which == k)))
+            else:
+                add(rep.kind, "accepted", rep.n_accepted)
+                add(rep.kind, "rejected", len(rep.rejected_ids))
+        return out
+
     def dem_fix(self, t_s: float, points_sensor_m: np.ndarray) -> E.UpdateReport | None:
         """Register one Lidar cloud (sensor frame, (N, 3)) on :attr:`dem` -> 3-D position fix."""
         from .dem_match import match_cloud

@@ -18,6 +18,10 @@ def test_hazard_at_target_retargets_and_lands_safely(tmp_path):
     summary = run_landing(SCENE, out_dir=tmp_path, progress=False, report=False)
     assert summary["landed"] is True
     assert summary["retargets"] >= 1
+    # the run summary tells which sources corrected the filter, and how often the gate refused them
+    upd = summary["nav_updates"]
+    assert upd["camera"]["accepted"] > 0 and upd["velocity"]["accepted"] > 0
+    assert all(set(c) == {"accepted", "rejected"} for c in upd.values())
     assert summary["touchdown_on_hazard"] is False
     # The planted block (5 m across) sits on the nominal site: the lander must be off it.
     planted = load_scene(SCENE).terrain.blocks.planted[0]

@@ -164,6 +164,11 @@ def test_camera_frames_end_to_end_through_navigator():
     assert np.any((ids >= 1_000_000_000) & (ids < 2_000_000_000))       # optical tracks
     assert np.any((ids >= 2_000_000_000) & (ids < 3_000_000_000))       # thermal tracks, own ids
     assert trep.n_accepted > 0
+    counts = nav.update_counts()
+    assert counts["nav_cam"]["accepted"] >= 20 and counts["tir"]["accepted"] > 0
+    total = sum(r.n_accepted for r in nav.reports)
+    assert sum(c["accepted"] for c in counts.values()) == total
+    assert sum(c["rejected"] for c in counts.values()) == sum(len(r.rejected_ids) for r in nav.reports)
     assert max(accepted[1:]) >= 20                   # tracked ORB features update the filter
     err = np.linalg.norm(nav.state.position_m - traj.position(nav.state.t_s))
     assert err < 3.0

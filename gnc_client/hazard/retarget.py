@@ -87,9 +87,13 @@ def candidate_mask(maps: HazardMaps, params: RetargetParams, use_reach: bool = T
     return ok
 
 
+def _divert_limited(params: RetargetParams) -> bool:
+    return params.nominal_target_xy_m is not None and bool(np.isfinite(params.max_divert_m))
+
+
 def within_divert(maps: HazardMaps, params: RetargetParams) -> np.ndarray:
     """Cells whose centre lies within max_divert_m of the nominal target (all when unset)."""
-    if params.nominal_target_xy_m is None or not np.isfinite(params.max_divert_m):
+    if not _divert_limited(params):
         return np.ones(maps.grid.shape, dtype=bool)
     xs, ys = maps.grid.cell_centres_m()
     nx, ny = params.nominal_target_xy_m
@@ -124,7 +128,8 @@ def _why_not(maps: HazardMaps, i: int, j: int, params: RetargetParams, clearance
         bits.append(f"reach class {CLASS_NAMES[int(maps.reach_class[i, j])]} (d={maps.reach_distance[i, j]:.2f})")
     if maps.science_excluded[i, j]:
         bits.append("inside a planetary-protection zone")
-    if not within_divert(maps, params)[i, j]:
+    if _divert_limited(params) and not (
+            np.hypot(*(maps.grid.centre_of(i, j) - np.asarray(params.nominal_target_xy_m))) <= params.max_divert_m):
         bits.append(f"more than {params.max_divert_m:.0f} m from the nominal target")
     if goodness is None:
         goodness = float(maps.goodness[i, j])
@@ -176,7 +181,7 @@ def select_target(maps: HazardMaps, current_target_m, params: RetargetParams = R
             n_safe = int(np.sum(maps.safety_valid & (np.nan_to_num(maps.safety) >= params.safety_min)))
             n_reach = int(np.sum(maps.reach_class == R))
             why = f"no cell is safe, reachable and good ({n_safe} safe cells, {n_reach} reachable cells"
-            if np.isfinite(params.max_divert_m) and params.nominal_target_xy_m is not None:
+            if _divert_limited(params):
                 why += f", {int(np.sum(within_divert(maps, params)))} cells within the divert limit"
             why += ")"
         return keep(f"no safe site known: {why}; keeping current target", False)

@@ -115,10 +115,12 @@ def test_goodness_is_monotone_random_pairs():
 def test_min_max_engine_is_not_monotone():
     """Why the default is product/sum: min/max with the same tables breaks monotonicity (RULES.md)."""
     rb = load_rules(engine={"and": "min", "aggregation": "max"}).rulebases["lidar"]
-    # Found by random search and kept: slope 0.58 -> 0.65 (worse), roughness 0.82.
-    s_good = evaluate(rb, 0.58179985, 0.81517661)
-    s_worse = evaluate(rb, 0.65013558, 0.81517661)
+    # Found by random search and kept: slope 0.62 -> 0.72 (worse), roughness 0.93.
+    s_good = evaluate(rb, 0.62, 0.93)
+    s_worse = evaluate(rb, 0.72, 0.93)
     assert s_worse > s_good + 0.05
+    rb_default = default_rules().rulebases["lidar"]
+    assert evaluate(rb_default, 0.72, 0.93) <= evaluate(rb_default, 0.62, 0.93)
 
 
 def test_safety_extremes_and_output_range():
@@ -142,7 +144,7 @@ def test_rules_file_errors_name_the_field(tmp_path):
     bad.write_text(text.replace(f_row, '["H", "H", "Q", "P"],  # F '))
     with pytest.raises(ValueError, match=r"rulebases\.lidar\.table\[1, 2\] = 'Q'"):
         load_rules(bad)
-    bad.write_text(text.replace("[0.25, 0.45, 0.5, 0.7], [0.6", "[0.45, 0.25, 0.5, 0.7], [0.6", 1))
+    bad.write_text(text.replace("[0.25, 0.45, 0.5, 0.78], [0.67", "[0.45, 0.25, 0.5, 0.78], [0.67", 1))
     with pytest.raises(ValueError, match=r"inputs\.slope\.mf\[1\].*a <= b <= c <= d"):
         load_rules(bad)
     bad.write_text(text.replace('and = "product"', 'and = "lukasiewicz"'))

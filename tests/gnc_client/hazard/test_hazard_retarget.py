@@ -277,7 +277,9 @@ def test_assess_keeps_the_margin_around_a_block():
 def test_slope_at_the_tip_over_limit_is_never_safe_and_two_thirds_of_it_on_smooth_ground_is():
     from gnc_client.hazard import default_rules, evaluate
     rb = default_rules().rulebases["lidar"]
-    assert evaluate(rb, 1.0, 0.0) < 0.2 and evaluate(rb, 0.95, 0.1) < 0.55
+    assert evaluate(rb, 1.0, 0.0) < 0.2 and evaluate(rb, 0.97, 0.1) < 0.55
     assert evaluate(rb, 0.67, 0.1) > 0.55       # 8 deg under a 12 deg tip-over: safe
+    # the Lidar's slope is accurate to a fraction of a degree (RULES.md), so 11 of 12 deg is still safe
+    assert evaluate(rb, 0.92, 0.1) > 0.55
     with pytest.raises(ValueError, match="hazard_margin_m"):
         HdaParams(hazard_margin_m=-1.0)

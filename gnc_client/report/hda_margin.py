@@ -2,17 +2,21 @@
 
     python -m gnc_client.report.hda_margin RUN_DIR [RUN_DIR ...] [--margins-m 0.75,1,1.25,1.5,2]
                                            [--radius-m 50] [--false-alarm-max 0.2]
-                                           [--bands-m 0,300,600,1e9] [--as-placed]
+                                           [--bands-m 0,300,600,1e9]
+                                           [--placement registered|nav|as-placed]
 
 Every HDA cycle saved in ``RUN_DIR/hazard/hda_NNN.npz`` holds the Lidar's own safety map
 before the margin (``safety_lidar``), its valid mask and the ground-truth hazard mask of the
 same grid. For each margin this tool grows the flags of that map by the margin (the same grey
 erosion as in flight, ``maps.hazard_margin_safety``) and scores it as :mod:`.hda_stats` scores
-its "lidar_assessed_placement_corrected" view: cells with Lidar data within ``radius_m`` of the
-site chosen in that cycle, the truth mask moved by the navigation error at the cycle's time
-(``--as-placed``: not moved). It prints, per altitude band, detection and false-alarm rates
-for every margin and the smallest margin whose detection is at least 99 % with false alarms
-at most ``--false-alarm-max`` (or "none"). The margin is ``[hda] hazard_margin_m``.
+its Lidar-assessed views: cells with Lidar data within ``radius_m`` of the site chosen in that
+cycle, with the truth mask placed by ``--placement``: ``registered`` (default) moves it by the
+shift that lays the measured slope map on the truth slope map (the "lidar_assessed_registered"
+view: every misplacement taken out, position and attitude alike), ``nav`` by the navigation
+position error at the cycle's time ("lidar_assessed_placement_corrected"), ``as-placed`` not at
+all ("lidar_assessed"). It prints, per altitude band, detection and false-alarm rates for every
+margin and the smallest margin whose detection is at least 99 % with false alarms at most
+``--false-alarm-max`` (or "none"). The margin is ``[hda] hazard_margin_m``.
 
 Only the Lidar map is re-scored: camera and thermal maps do not see slope, and the margin is
 there for the Lidar's block rims (RULES.md "Hazard margin").
@@ -28,9 +32,10 @@ from pathlib import Path
 import numpy as np
 
 from ..hazard.maps import hazard_margin_safety
-from .hda_stats import _altitudes, _nav_error_fn, cycle_scores, runs_have_hazard_dirs
+from .hda_stats import _altitudes, _nav_error_fn, cycle_scores, registration_shift_cells, runs_have_hazard_dirs
 
 DETECTION_MIN = 0.99
+PLACEMENTS = ("registered", "nav", "as-placed")
 
 
 def _float_list(text: str, name: str) -> list[float]:
@@ -44,8 +49,11 @@ def _float_list(text: str, name: str) -> list[float]:
 
 
 def margin_sweep(run_dirs, margins_m, radius_m: float = 50.0, bands_m=(0.0, 300.0, 600.0, 1e9),
-                 placement_corrected: bool = True) -> dict:
-    """{band: {margin: counts and rates}} over the cycles of ``run_dirs``."""
+                 placement: str = "registered") -> dict:
+    """{band: {margin: counts and rates}} over the cycles of ``run_dirs``; ``placement`` is one of
+    :data:`PLACEMENTS` (module docstring)."""
+    if placement not in PLACEMENTS:
+        raise ValueError(f"margin_sweep: placement must be one of {PLACEMENTS}, got {placement!r}")
     margins = [float(m) for m in margins_m]
     if not margins or any(not (m >= 0 and math.isfinite(m)) for m in margins):
         raise ValueError(f"margin_sweep: margins_m must be finite and >= 0, got {margins_m!r}")
@@ -57,7 +65,7 @@ def margin_sweep(run_dirs, margins_m, radius_m: float = 50.0, bands_m=(0.0, 300.
     cycles = {n: 0 for n in names}
     for run in map(Path, run_dirs):
         alts = _altitudes(run)
-        nav_error = _nav_error_fn(run) if placement_corrected else None
+        nav_error = _nav_error_fn(run) if placement == "nav" else None
         for k, path in enumerate(sorted((run / "hazard").glob("hda_*.npz"))):
             with np.load(path) as f:
                 npz = {key: f[key] for key in f.files}
@@ -68,13 +76,16 @@ def margin_sweep(run_dirs, margins_m, radius_m: float = 50.0, bands_m=(0.0, 300.
             if band is None:
                 continue
             err = nav_error(float(np.asarray(npz.get("t_s", math.nan)))) if nav_error else None
+            reg = registration_shift_cells(npz) if placement == "registered" else None
+            if placement == "registered" and reg is None:
+                continue
             valid = np.asarray(npz["lidar_valid"], bool)
             raw = np.where(valid, np.asarray(npz["safety_lidar"], float), np.nan)
             cell = float(npz["cell_m"])
             scored_any = False
             for m in margins:
                 grown = dict(npz, safety=hazard_margin_safety(raw, valid, m / cell), safety_valid=valid)
-                sc = cycle_scores(grown, radius_m, lidar_assessed=True, nav_error_xy_m=err)
+                sc = cycle_scores(grown, radius_m, lidar_assessed=True, nav_error_xy_m=err, truth_shift_cells=reg)
                 if sc is None:
                     continue
                 counts[band][m] += [sc["tp"], sc["fn"], sc["fp"], sc["tn"]]
@@ -106,13 +117,14 @@ def main(argv=None) -> int:
     ap.add_argument("--radius-m", type=float, default=50.0)
     ap.add_argument("--false-alarm-max", type=float, default=0.2)
     ap.add_argument("--bands-m", type=lambda s: _float_list(s, "--bands-m"), default=[0.0, 300.0, 600.0, 1e9])
-    ap.add_argument("--as-placed", action="store_true", help="do not move the truth by the navigation error")
+    ap.add_argument("--placement", choices=PLACEMENTS, default="registered",
+                    help="how the truth mask is laid on the map before scoring (module docstring)")
     ap.add_argument("--json", action="store_true", help="print the whole sweep as JSON")
     a = ap.parse_args(argv)
     if not runs_have_hazard_dirs("hda_margin", a.runs):
         return 2
     try:
-        res = margin_sweep(a.runs, a.margins_m, a.radius_m, a.bands_m, placement_corrected=not a.as_placed)
+        res = margin_sweep(a.runs, a.margins_m, a.radius_m, a.bands_m, placement=a.placement)
     except ValueError as exc:
         print(f"hda_margin: error: {exc}", file=sys.stderr)
         return 2

@@ -18,6 +18,13 @@ Three more views of the fused map separate what limits it:
 * ``placement_corrected``: the truth mask moved by the navigation error at the cycle's time
   (``trajectory.csv``): the map is placed with the navigation pose, so a 4 m navigation error
   moves every hazard edge by 4 m against the truth, which is navigation's error, not detection's.
+* ``lidar_assessed_registered``: the Lidar-assessed cells with the truth mask moved by the
+  whole-cell shift that best lays the measured slope map on the truth slope map
+  (:func:`registration_shift_cells`). The Lidar cloud is put into the scene with the estimated
+  position *and attitude*, so from 700 m up a 0.1 mrad attitude error moves the map as much as
+  the position error does; the position-only correction above then leaves 1.4-2.2 m (median) of
+  misplacement in the maps above 300 m of the session-6 campaign. The registration takes out
+  all of it, whatever its source, and measures the detection alone.
 """
 from __future__ import annotations
 
@@ -37,14 +44,55 @@ SENSOR_MAPS = {"fused": ("safety", "safety_valid"), "lidar": ("safety_lidar", "l
                "camera": ("safety_camera", "camera_valid"), "thermal": ("safety_thermal", "thermal_valid")}
 
 
+def registration_shift_cells(npz: dict, max_shift_cells: int = 10) -> tuple[int, int] | None:
+    """The whole-cell shift ``(rows, cols)`` that moves the truth onto the measured map.
+
+    It minimises the mean absolute difference between the measured slope (``slope_rad`` where
+    ``lidar_valid``) and the truth slope (``truth_slope_rad``) moved by the shift, over every
+    shift up to ``max_shift_cells`` each way. A hazard truly in cell (i, j) then sits in map cell
+    (i + rows, j + cols). None when the cycle has no slope, no truth slope or too few measured
+    cells (200) to register.
+    """
+    if max_shift_cells < 0:
+        raise ValueError(f"registration_shift_cells: max_shift_cells must be >= 0, got {max_shift_cells!r}")
+    if not all(k in npz for k in ("slope_rad", "truth_slope_rad", "lidar_valid")):
+        return None
+    meas = np.asarray(npz["slope_rad"], float)
+    truth = np.asarray(npz["truth_slope_rad"], float)
+    valid = np.asarray(npz["lidar_valid"], bool) & np.isfinite(meas)
+    if meas.shape != truth.shape or valid.sum() < 200:
+        return None
+    meas = np.where(valid, meas, 0.0)
+    truth = np.nan_to_num(truth, nan=0.0)
+    ny, nx = meas.shape
+    best, best_shift = math.inf, (0, 0)
+    # one vectorised difference per candidate shift (441 for 10 cells), not per cell
+    for di in range(-max_shift_cells, max_shift_cells + 1):
+        for dj in range(-max_shift_cells, max_shift_cells + 1):
+            m_sl = (slice(max(di, 0), ny + min(di, 0)), slice(max(dj, 0), nx + min(dj, 0)))
+            t_sl = (slice(max(-di, 0), ny + min(-di, 0)), slice(max(-dj, 0), nx + min(-dj, 0)))
+            w = valid[m_sl]
+            n = int(np.count_nonzero(w))
+            if n < 200:
+                continue
+            err = float(np.abs(meas[m_sl] - truth[t_sl])[w].mean())
+            if err < best:
+                best, best_shift = err, (di, dj)
+    return best_shift if math.isfinite(best) else None
+
+
 def cycle_scores(npz: dict, radius_m: float, safety_min: float = DEFAULT_SAFETY_MIN,
                  sensor: str = "fused", lidar_assessed: bool = False,
-                 nav_error_xy_m=None) -> dict | None:
+                 nav_error_xy_m=None, truth_shift_cells=None) -> dict | None:
     """Counts for one cycle, or None when it has no such safety map or no truth.
 
     ``lidar_assessed``: score only cells with Lidar data. ``nav_error_xy_m``: the navigation
     error (estimate - truth) when the map was made; the truth mask is moved by it first.
+    ``truth_shift_cells``: (rows, cols) to move the truth mask by instead (a registration,
+    :func:`registration_shift_cells`).
     """
+    if nav_error_xy_m is not None and truth_shift_cells is not None:
+        raise ValueError("cycle_scores: give nav_error_xy_m or truth_shift_cells, not both")
     if sensor not in SENSOR_MAPS:
         raise ValueError(f"cycle_scores: sensor must be one of {sorted(SENSOR_MAPS)}, got {sensor!r}")
     key, valid_key = SENSOR_MAPS[sensor]
@@ -70,6 +118,11 @@ def cycle_scores(npz: dict, radius_m: float, safety_min: float = DEFAULT_SAFETY_
         # a hazard truly at x appears in the map at x + e (rows run north with y)
         moved = shift(truth.astype(np.uint8), (e[1] / cell, e[0] / cell), order=0, mode="constant", cval=0)
         truth = moved.astype(bool)
+    elif truth_shift_cells is not None:
+        from scipy.ndimage import shift
+
+        di, dj = (int(v) for v in truth_shift_cells)
+        truth = shift(truth.astype(np.uint8), (di, dj), order=0, mode="constant", cval=0).astype(bool)
     x0, y0 = (float(v) for v in np.asarray(npz["origin_m"])[:2])
     xs = x0 + (np.arange(nx) + 0.5) * cell
     ys = y0 + (np.arange(ny) + 0.5) * cell
@@ -127,7 +180,7 @@ def _nav_error_fn(run_dir: Path):
 def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 1e9)) -> dict:
     rows: dict[str, list[dict]] = {name: [] for name in SENSOR_MAPS}
     views: dict[str, list[dict]] = {"final_cycle": [], "lidar_assessed": [], "placement_corrected": [],
-                                    "lidar_assessed_placement_corrected": []}
+                                    "lidar_assessed_placement_corrected": [], "lidar_assessed_registered": []}
     for run in map(Path, run_dirs):
         alts = _altitudes(run)
         nav_error = _nav_error_fn(run)
@@ -146,10 +199,12 @@ def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 
                 if name == "fused" and k == len(paths) - 1:
                     views["final_cycle"].append(sc)
             err = nav_error(float(np.asarray(npz.get("t_s", math.nan)))) if nav_error else None
+            reg = registration_shift_cells(npz)
             for view, kw in (("lidar_assessed", {"lidar_assessed": True}),
                              ("placement_corrected", {"nav_error_xy_m": err}),
-                             ("lidar_assessed_placement_corrected", {"lidar_assessed": True, "nav_error_xy_m": err})):
-                if "nav_error_xy_m" in kw and err is None:
+                             ("lidar_assessed_placement_corrected", {"lidar_assessed": True, "nav_error_xy_m": err}),
+                             ("lidar_assessed_registered", {"lidar_assessed": True, "truth_shift_cells": reg})):
+                if ("nav_error_xy_m" in kw and err is None) or ("truth_shift_cells" in kw and reg is None):
                     continue
                 sc = cycle_scores(npz, radius_m, **kw)
                 if sc is not None:

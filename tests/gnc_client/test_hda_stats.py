@@ -4,6 +4,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from gnc_client.report.hda_stats import cycle_scores, hda_statistics, main
 
@@ -82,3 +83,16 @@ def test_views_final_cycle_lidar_cells_and_navigation_placement(tmp_path):
         lid = cycle_scores({k: f[k] for k in f.files}, 50.0, lidar_assessed=True)
     assert lid["tp"] + lid["fn"] + lid["fp"] + lid["tn"] == 50
     assert v["lidar_assessed"]["cycles"] == 2
+
+
+def test_registration_needs_slopes_and_enough_cells():
+    from gnc_client.report.hda_stats import registration_shift_cells
+
+    rng = np.random.default_rng(1)
+    s = rng.uniform(0, 0.3, (30, 30))
+    npz = {"slope_rad": s, "truth_slope_rad": s, "lidar_valid": np.ones((30, 30), bool)}
+    assert registration_shift_cells(npz) == (0, 0)
+    assert registration_shift_cells({**npz, "lidar_valid": np.zeros((30, 30), bool)}) is None
+    assert registration_shift_cells({"slope_rad": s, "lidar_valid": npz["lidar_valid"]}) is None
+    with pytest.raises(ValueError, match="max_shift_cells"):
+        registration_shift_cells(npz, -1)

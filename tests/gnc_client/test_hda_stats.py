@@ -96,3 +96,28 @@ def test_registration_needs_slopes_and_enough_cells():
     assert registration_shift_cells({"slope_rad": s, "lidar_valid": npz["lidar_valid"]}) is None
     with pytest.raises(ValueError, match="max_shift_cells"):
         registration_shift_cells(npz, -1)
+
+
+def test_registered_view_recovers_a_misplaced_map(tmp_path):
+    """A 20 x 20 cycle whose map sits 2 cells east of the truth (slope and flags alike): the
+    registered view finds the shift from the slopes and counts all 4 unsafe cells as flagged,
+    where as placed only 2 of them are."""
+    run = tmp_path / "run"
+    (run / "hazard").mkdir(parents=True)
+    rng = np.random.default_rng(3)
+    truth_slope = rng.uniform(0.0, 0.3, (20, 20))
+    slope = np.roll(truth_slope, 2, axis=1)
+    truth = np.zeros((20, 20), np.uint8)
+    truth[5, 4:8] = 1
+    safety = np.full((20, 20), 0.9)
+    safety[5, 6:10] = 0.2
+    np.savez(run / "hazard" / "hda_000.npz", safety=safety, safety_valid=np.ones((20, 20), bool), truth_hazard=truth,
+             cell_m=np.asarray(1.0), origin_m=np.array([0.0, 0.0]), chosen_target_m=np.array([10.0, 10.0, 0.0]),
+             t_s=np.asarray(1.0), lidar_valid=np.ones((20, 20), bool), safety_lidar=safety, slope_rad=slope,
+             truth_slope_rad=truth_slope)
+    v = hda_statistics([run], radius_m=50.0)["views"]
+    assert v["lidar_assessed"]["detection_rate"] == 0.5
+    reg = v["lidar_assessed_registered"]
+    assert reg["cycles"] == 1 and reg["detection_rate"] == 1.0 and reg["false_alarm_rate"] == 0.0
+    with pytest.raises(ValueError, match="not both"):
+        cycle_scores({}, 50.0, nav_error_xy_m=[0.0, 0.0], truth_shift_cells=(0, 0))

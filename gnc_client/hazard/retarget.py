@@ -91,13 +91,18 @@ def _divert_limited(params: RetargetParams) -> bool:
     return params.nominal_target_xy_m is not None and bool(np.isfinite(params.max_divert_m))
 
 
+def _distance_to_nominal_m(params: RetargetParams, x_m, y_m):
+    """Horizontal distance (scene frame) from points to the nominal target (set when limited)."""
+    nx, ny = params.nominal_target_xy_m
+    return np.hypot(np.asarray(x_m) - nx, np.asarray(y_m) - ny)
+
+
 def within_divert(maps: HazardMaps, params: RetargetParams) -> np.ndarray:
     """Cells whose centre lies within max_divert_m of the nominal target (all when unset)."""
     if not _divert_limited(params):
         return np.ones(maps.grid.shape, dtype=bool)
     xs, ys = maps.grid.cell_centres_m()
-    nx, ny = params.nominal_target_xy_m
-    return np.hypot(xs[None, :] - nx, ys[:, None] - ny) <= params.max_divert_m
+    return _distance_to_nominal_m(params, xs[None, :], ys[:, None]) <= params.max_divert_m
 
 
 def score_map(maps: HazardMaps, params: RetargetParams,
@@ -129,7 +134,7 @@ def _why_not(maps: HazardMaps, i: int, j: int, params: RetargetParams, clearance
     if maps.science_excluded[i, j]:
         bits.append("inside a planetary-protection zone")
     if _divert_limited(params) and not (
-            np.hypot(*(maps.grid.centre_of(i, j) - np.asarray(params.nominal_target_xy_m))) <= params.max_divert_m):
+            _distance_to_nominal_m(params, *maps.grid.centre_of(i, j)) <= params.max_divert_m):
         bits.append(f"more than {params.max_divert_m:.0f} m from the nominal target")
     if goodness is None:
         goodness = float(maps.goodness[i, j])

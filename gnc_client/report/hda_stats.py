@@ -111,18 +111,16 @@ def cycle_scores(npz: dict, radius_m: float, safety_min: float = DEFAULT_SAFETY_
         valid &= np.asarray(npz["lidar_valid"], bool)
     ny, nx = safety.shape
     cell = float(npz["cell_m"])
+    shift_cells = None   # (rows, cols) that a hazard truly in a cell appears moved by in the map
     if nav_error_xy_m is not None:
-        from scipy.ndimage import shift
-
         e = np.asarray(nav_error_xy_m, float).reshape(2)
-        # a hazard truly at x appears in the map at x + e (rows run north with y)
-        moved = shift(truth.astype(np.uint8), (e[1] / cell, e[0] / cell), order=0, mode="constant", cval=0)
-        truth = moved.astype(bool)
+        shift_cells = (e[1] / cell, e[0] / cell)     # a hazard truly at x appears at x + e; rows run north
     elif truth_shift_cells is not None:
+        shift_cells = tuple(int(v) for v in truth_shift_cells)
+    if shift_cells is not None:
         from scipy.ndimage import shift
 
-        di, dj = (int(v) for v in truth_shift_cells)
-        truth = shift(truth.astype(np.uint8), (di, dj), order=0, mode="constant", cval=0).astype(bool)
+        truth = shift(truth.astype(np.uint8), shift_cells, order=0, mode="constant", cval=0).astype(bool)
     x0, y0 = (float(v) for v in np.asarray(npz["origin_m"])[:2])
     xs = x0 + (np.arange(nx) + 0.5) * cell
     ys = y0 + (np.arange(ny) + 0.5) * cell

@@ -51,6 +51,8 @@ from .embedded_server import EmbeddedServer, ServerAddress
 from .guidance import GfoldPlanner, GfoldProblem
 from .imu import Imu, ImuParams
 from .nav_block import NavigationBlock
+from .navigation.geometry import so3_log
+from .star_tracker import StarTracker, StarTrackerParams
 from .recorder import RunRecorder
 
 CAPTURE_SENSORS = ("camera", "thermal", "lidar")
@@ -220,6 +222,7 @@ class LandingSimulation:
         self.controller: Controller | None = None
         self.nav: NavigationBlock | None = None
         self.imu: Imu | None = None
+        self.star_tracker: StarTracker | None = None
         self.wall_t0 = time.perf_counter()
         self._hda_lander = hda.LanderParams(L.footprint_radius_m, math.radians(L.tipover_slope_deg), L.clearance_m)
         # Reachability from this lander's divert authority; the ellipse is not shrunk because,
@@ -257,6 +260,9 @@ class LandingSimulation:
                                    heading_scene=self.vehicle.heading_scene)
         self.dynamics.reset(truth)
         self.imu = Imu(ImuParams.from_scene(s.sensors.imu), self.vehicle, self.gravity, subsystem_rng(self.seed, "imu"))
+        self.star_tracker = (StarTracker(StarTrackerParams.from_scene(s.sensors.star_tracker),
+                                         subsystem_rng(self.seed, "star_tracker"))
+                             if s.sensors.star_tracker.enabled else None)
         self.nav = NavigationBlock.create(s, truth, self.gravity, self.mounts.T_body_sensor, self.link.models,
                                           subsystem_rng(self.seed, "navigation.init"))
         self._load_prior_map()
@@ -596,6 +602,10 @@ class LandingSimulation:
                 w_sum += sample.angular_rate_rad_per_s
         with _Timer(st, "navigation.imu"):
             self.nav.imu(st.t_s, f_sum / n_imu, w_sum / n_imu)
+        if self.star_tracker is not None and self.star_tracker.due(st.t_s):
+            with _Timer(st, "navigation.star_tracker"):
+                sample = self.star_tracker.sample(st.t_s, st.truth.attitude_wxyz, self.sun_dir_scene)
+                self.nav.star_tracker(st.t_s, sample, self.star_tracker.params.covariance_scene)
         self._capture_due()
         for ev in self.nav.drain_events():
             self.recorder.event(ev)
@@ -629,6 +639,9 @@ class LandingSimulation:
         sig_p = np.sqrt(np.clip(np.diag(est.position_covariance), 0, None))
         sig_v = np.sqrt(np.clip(np.diag(est.velocity_covariance), 0, None))
         nees = self.nav.nees(t.position_m, t.velocity_m_per_s, t.attitude_wxyz)
+        # global attitude error (scene frame): R_true = Exp(att_err) R_est, the filter's convention
+        att_err = so3_log(quat_to_matrix(t.attitude_wxyz) @ quat_to_matrix(est.attitude_wxyz).T)
+        sig_a = np.sqrt(np.clip(np.diag(est.attitude_covariance), 0, None))
         self.recorder.row({
             "t_s": st.t_s, "phase": st.phase,
             "x_m": t.position_m[0], "y_m": t.position_m[1], "z_m": t.position_m[2],
@@ -643,6 +656,8 @@ class LandingSimulation:
             "sigma_vx_m_per_s": sig_v[0], "sigma_vy_m_per_s": sig_v[1], "sigma_vz_m_per_s": sig_v[2],
             "altitude_m": self._true_altitude(), "target_x_m": st.target_m[0], "target_y_m": st.target_m[1],
             "target_z_m": st.target_m[2], "nees": nees, "landmarks": len(est.landmark_ids),
+            "att_err_x_rad": att_err[0], "att_err_y_rad": att_err[1], "att_err_z_rad": att_err[2],
+            "sigma_att_x_rad": sig_a[0], "sigma_att_y_rad": sig_a[1], "sigma_att_z_rad": sig_a[2],
         })
 
     def _true_altitude(self) -> float:

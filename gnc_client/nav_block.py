@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from scenes.frames import pose_to_transform
+from scenes.frames import pose_to_transform, quat_to_matrix
 from scenes.schema import Scene
 
 from .dynamics import GravityModel, TruthState, non_thrust_acceleration_m_per_s2
@@ -81,6 +81,7 @@ class NavigationBlock:
         self._last_map_fix_t_s = -math.inf
         self.map_fixes = 0
         self.imu_only = False
+        self._star_tracker_outage: str | None = None
         self.use_dem_fix = True
         # the descent sun (ephemeris) and fill light, to relight the orbital map; None: use it as imaged
         self.descent_sun_scene: np.ndarray | None = None
@@ -179,6 +180,24 @@ class NavigationBlock:
     # -- inputs --------------------------------------------------------------------------
     def imu(self, t_s: float, specific_force_body_m_per_s2, angular_rate_body_rad_per_s) -> None:
         self.navigator.imu(t_s, specific_force_body_m_per_s2, angular_rate_body_rad_per_s)
+
+    def star_tracker(self, t_s: float, sample, covariance_fn) -> None:
+        """One star-tracker answer (:class:`gnc_client.star_tracker.StarTrackerSample`).
+
+        ``covariance_fn(R_scene_body)``: its rotation-error covariance in the scene frame,
+        evaluated at the estimated attitude (the filter never sees the truth).
+        """
+        if self.imu_only:
+            return
+        if sample.attitude_wxyz is None:
+            # logged when the reason changes: a sun exclusion lasts minutes at 2 Hz
+            if sample.reason != self._star_tracker_outage:
+                self.navigator.dropout(t_s, "star_tracker", sample.reason)
+            self._star_tracker_outage = sample.reason
+            return
+        self._star_tracker_outage = None
+        est = self.navigator.estimate()
+        self.navigator.attitude_fix(t_s, sample.attitude_wxyz, covariance_fn(quat_to_matrix(est.attitude_wxyz)))
 
     def frame(self, sensor: str, t_s: float, frame) -> None:
         """Route one frame (a client Frame, or None for a missing one) to the navigator."""

@@ -292,11 +292,29 @@ class Imu:
 
 
 @dataclass(frozen=True)
+class StarTracker:
+    """Attitude from the stars (simulated on the GN&C side from the truth attitude, like the IMU)."""
+
+    enabled: bool = spec(False)
+    rate_hz: float = spec(2.0, lo=0.01, hi=100.0, lo_open=True)
+    sigma_cross_boresight_arcsec: float = spec(10.0, lo=0.0, hi=3600.0,
+                                               doc="1-sigma white noise about the two axes across the boresight")
+    sigma_roll_arcsec: float = spec(60.0, lo=0.0, hi=3600.0, doc="1-sigma white noise about the boresight")
+    boresight_tilt_deg: float = spec(30.0, lo=-90.0, hi=90.0,
+                                     doc="boresight from the body +z axis (up in hover) toward body -x")
+    sun_exclusion_deg: float = spec(30.0, lo=0.0, hi=180.0,
+                                    doc="no solution while the sun is this close to the boresight")
+    dropout_probability: float = spec(0.0, lo=0.0, hi=1.0)
+    fail_after_s: float = spec(1e9, lo=0.0, hi=1e9, doc="the tracker stops answering from this time (fault injection)")
+
+
+@dataclass(frozen=True)
 class Sensors:
     camera: Camera = spec(Camera())
     thermal: Thermal = spec(Thermal())
     lidar: Lidar = spec(Lidar())
     imu: Imu = spec(Imu())
+    star_tracker: StarTracker = spec(StarTracker())
 
 
 @dataclass(frozen=True)

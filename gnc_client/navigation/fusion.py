@@ -61,6 +61,7 @@ from . import ekf_slam as E
 from . import features as FT
 from . import models as M
 from .icp import point_to_plane_icp
+from .geometry import quat_to_matrix
 
 CAMERA_KINDS = ("optical", "thermal")
 # map slot of the DEM-fix bias (a pseudo-landmark: 3 states, never observed by a sensor track)
@@ -319,6 +320,10 @@ class TerrainRelativeNavigator:
         self.events.append({"t_s": float(t_s), "kind": kind, "sensor": sensor, "reason": reason})
         if warn:
             warnings.warn(f"navigation {kind}: {sensor} at t={t_s:.3f} s: {reason}", E.NavigationWarning, stacklevel=3)
+
+    def dropout(self, t_s: float, sensor: str, reason: str) -> None:
+        """Record that ``sensor`` gave nothing at ``t_s`` (for sensors simulated outside the navigator)."""
+        self._event(t_s, "dropout", sensor, reason)
 
     def drain_events(self) -> list[dict]:
         out, self.events = self.events, []
@@ -848,6 +853,22 @@ class TerrainRelativeNavigator:
         h, H = M.velocity_model(self.state.velocity_m_per_s)
         self.state, rep = E.observe_robot(self.state, "velocity", v - h, H, R, self.config.filter.gate_probability)
         self.reports.append(rep)
+        return rep
+
+    def attitude_fix(self, t_s: float, attitude_wxyz, covariance) -> E.UpdateReport | None:
+        """Absolute attitude (star tracker, scene <- body) with the 3x3 covariance of its rotation error."""
+        q = np.asarray(attitude_wxyz, float).reshape(4)
+        R = np.asarray(covariance, float).reshape(3, 3)
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(R)) and np.linalg.norm(q) > 0.5):
+            self._event(t_s, "dropout", "star_tracker", "non-finite attitude", warn=True)
+            return None
+        self._advance_to(t_s)
+        h, H = M.attitude_model(self.state.R_scene_body)
+        z = M.attitude_residual(quat_to_matrix(q / np.linalg.norm(q)), h)
+        self.state, rep = E.observe_robot(self.state, "attitude", z, H, R, self.config.filter.gate_probability)
+        self.reports.append(rep)
+        if rep.n_accepted == 0:
+            self._event(t_s, "rejected", "star_tracker", f"attitude failed the gate (NIS {float(rep.nis[0]):.1f})")
         return rep
 
     def map_fix(self, sensor: str, t_s: float, image: np.ndarray, orbital_map, ground_height_m: float = 0.0,

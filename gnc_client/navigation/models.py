@@ -307,3 +307,22 @@ def horizontal_position_model(position_m):
     H = np.zeros((2, ROBOT_DIM))
     H[0, 0] = H[1, 1] = 1.0
     return np.asarray(position_m, float)[:2].copy(), H
+
+
+def attitude_model(R_scene_body):
+    """Absolute attitude (star tracker): ``h = R_scene_body``, ``H = [0 0 I 0 0]``.
+
+    With global attitude errors (``R_true = Exp(dtheta) R_est``) a measurement
+    ``R_meas = Exp(n) R_true`` has the residual :func:`attitude_residual` ``~ dtheta + n``.
+    Returns ``(h (3x3), H (3x15))``.
+    """
+    H = np.zeros((3, ROBOT_DIM))
+    H[:, TH_SL] = np.eye(3)
+    return np.asarray(R_scene_body, float).copy(), H
+
+
+def attitude_residual(R_measured, R_predicted) -> np.ndarray:
+    """``Log(R_measured R_predicted^T)``: the rotation vector (scene frame) from prediction to measurement."""
+    from .geometry import so3_log
+
+    return so3_log(np.asarray(R_measured, float) @ np.asarray(R_predicted, float).T)

@@ -141,3 +141,42 @@ def test_hda_mosaic_fills_the_footprint_cells_a_single_scan_misses(server):
     both = np.isfinite(e1) & np.isfinite(e3)
     if both.any():   # the extra scans see the same ground
         assert np.median(np.abs(e1[both] - e3[both])) < 0.3
+
+
+def _attitude_error_rad(sim) -> float:
+    from gnc_client.navigation.geometry import quat_to_matrix, so3_log
+
+    est = sim.nav.estimate()
+    return float(np.linalg.norm(so3_log(quat_to_matrix(sim.state.truth.attitude_wxyz)
+                                        @ quat_to_matrix(est.attitude_wxyz).T)))
+
+
+def test_star_tracker_feeds_the_filter_and_its_failure_is_logged_once(server):
+    """[sensors.star_tracker] in the loop: 2 Hz attitude fixes take the 0.2 deg initial attitude
+    error to arcseconds; a tracker that fails mid-flight gives one dropout event with the reason."""
+    base = load_scene(SCENE)
+    results = {}
+    for name, tracker in (("off", dataclasses.replace(base.sensors.star_tracker, enabled=False)),
+                          ("on", dataclasses.replace(base.sensors.star_tracker, enabled=True, fail_after_s=3.0))):
+        scene = dataclasses.replace(base, sensors=dataclasses.replace(base.sensors, star_tracker=tracker))
+        link = SensorLink(server)
+        try:
+            sim = LandingSimulation(scene, link, seed=21)
+            events = []
+            sim.recorder.event = events.append
+            sim.reset()
+            err_at_fail = None
+            for _ in range(TICKS):
+                sim.step()
+                if err_at_fail is None and sim.state.t_s >= 3.0:
+                    err_at_fail = _attitude_error_rad(sim)
+            results[name] = (err_at_fail, sim.nav.update_counts(), events)
+        finally:
+            link.close()
+    arcsec = np.pi / 180 / 3600
+    err_on, counts_on, events_on = results["on"]
+    err_off, counts_off, _ = results["off"]
+    assert counts_on["attitude"]["accepted"] >= 5 and "attitude" not in counts_off
+    assert err_on < 60 * arcsec < err_off
+    outages = [e for e in events_on if e.get("sensor") == "star_tracker"]
+    assert len(outages) == 1 and "failed" in outages[0]["reason"] and outages[0]["t_s"] >= 3.0

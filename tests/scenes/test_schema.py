@@ -114,7 +114,7 @@ def test_scene_is_frozen():
 
 
 def test_every_key_carries_a_unit_or_is_dimensionless():
-    unit = re.compile(r"_(m|s|deg|K|kg|N|per_km2|hz|px|um|W|e|e_per_s|m_per_s|W_per_m2|m_per_s2|rad_per_s|mrad|ppm)$|_per_sqrt_hz$")
+    unit = re.compile(r"_(m|s|deg|K|kg|N|per_km2|hz|px|um|W|e|e_per_s|m_per_s|W_per_m2|m_per_s2|rad_per_s|mrad|arcsec|ppm)$|_per_sqrt_hz$")
     dimensionless = {
         "name", "seed", "description", "base", "hurst", "erosion_iterations", "erosion_rate", "path", "law",
         "rock_area_fraction", "power_exponent", "height_ratio", "planted", "snow_albedo", "ice_albedo",

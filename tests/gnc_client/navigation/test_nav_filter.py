@@ -337,3 +337,38 @@ def test_lidar_depth_of_camera_features_is_unbiased_on_an_oblique_plane():
     ray = np.array([1.0 / K.fx_px, 0.0, 1.0]) @ Rsc.T
     ray /= np.linalg.norm(ray)
     assert nav._lidar_depth(cam, nav.state.t_s, edge)[0] == pytest.approx(0.8 * ((p0 - c) @ n) / (ray @ n), rel=0.01)
+
+
+def _attitude_run(star_tracker: bool):
+    """The synthetic descent with 0.2 deg of initial attitude error, with or without a 2 Hz star tracker."""
+    from gnc_client.navigation.geometry import so3_log
+    from gnc_client.star_tracker import StarTracker, StarTrackerParams
+
+    params = StarTrackerParams(sigma_cross_boresight_arcsec=10.0, sigma_roll_arcsec=60.0)
+    tracker = StarTracker(params, np.random.default_rng(11))
+    errs, nis = [], []
+
+    def hook(t, nav, traj):
+        if star_tracker:
+            sample = tracker.sample(t, matrix_to_quat(traj.R(t)))
+            nav.attitude_fix(t, sample.attitude_wxyz, params.covariance_scene(nav.state.R_scene_body))
+        e = so3_log(traj.R(t) @ nav.state.R_scene_body.T)
+        errs.append(e)
+        nis.append(float(e @ np.linalg.solve(nav.state.covariance[6:9, 6:9], e)))
+
+    S.run(seed=4, duration_s=20.0, imu_dt=0.04, lidar_mode="tracks", hooks={"frame_end": hook},
+          p0_sigma={"sigma_attitude_rad": np.radians(0.2)})
+    return np.array(errs), np.array(nis)
+
+
+def test_star_tracker_bounds_attitude_error_and_stays_consistent():
+    arcsec = np.pi / 180 / 3600
+    errs, nis = _attitude_run(star_tracker=True)
+    without, _ = _attitude_run(star_tracker=False)
+    late = slice(len(errs) // 2, None)
+    # 10 arcsec across the boresight, 60 about it, with the gyro's noise between samples
+    # (measured: median 29, worst 64 arcsec over the second half)
+    assert np.max(np.linalg.norm(errs[late], axis=1)) < 90 * arcsec
+    # the terrain alone leaves 0.25 deg (median 917 arcsec)
+    assert np.median(np.linalg.norm(without[late], axis=1)) > 10 * np.median(np.linalg.norm(errs[late], axis=1))
+    assert in_band(nis, LO3, HI3) >= 0.8

@@ -160,3 +160,18 @@ def test_so3_round_trip():
         np.testing.assert_allclose(so3_log(so3_exp(phi)), phi, atol=1e-9)
         q = matrix_to_quat(so3_exp(phi))
         np.testing.assert_allclose(quat_to_matrix(q), so3_exp(phi), atol=1e-12)
+
+
+def test_attitude_model_jacobian(geom):
+    """Star tracker: the residual Log(R_meas R_est^T) moves by -H dx for an error-state step dx."""
+    p, R, _, _, _ = geom
+    R_meas = so3_exp(np.array([2e-4, -1e-4, 3e-4])) @ R
+    h, H = M.attitude_model(R)
+    np.testing.assert_allclose(h, R)
+    # exact where the filter linearises it (prediction = measurement) ...
+    f0 = lambda dx: -M.attitude_residual(R, perturb(p, R, dx)[1])
+    np.testing.assert_allclose(H, num_jac(f0, np.zeros(15)), atol=1e-8)
+    # ... and off it by the BCH term, half the residual (here 2e-4 of 4e-4 rad)
+    f = lambda dx: -M.attitude_residual(R_meas, perturb(p, R, dx)[1])
+    np.testing.assert_allclose(H, num_jac(f, np.zeros(15)), atol=2.5e-4)
+    np.testing.assert_allclose(M.attitude_residual(R_meas, R), [2e-4, -1e-4, 3e-4], atol=1e-12)

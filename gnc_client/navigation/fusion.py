@@ -42,6 +42,11 @@ and feeds it from
   same cloud also feeds the Lidar landmark updates (a small double count, covered by the
   inflation).  Lever-arm rotation terms are neglected.
 * absolute position fixes from :mod:`~gnc_client.navigation.map_relative` (:meth:`position_fix`).
+* absolute attitude from a star tracker (:meth:`attitude_fix`, model
+  :func:`~gnc_client.navigation.models.attitude_model`): the residual ``Log(R_meas R_est^T)``
+  with the tracker's covariance rotated into the scene frame. The terrain sensors alone leave
+  the attitude at 0.1-0.25 deg (a landmark map that turns with the lander fits the images as
+  well), and that error times the slant range misplaces every Lidar point.
 
 Dropouts (a dark frame with no features, a missing frame, a non-finite sample, a silent sensor)
 never raise: the filter goes on with what is left and :attr:`events` receives
@@ -698,7 +703,7 @@ class TerrainRelativeNavigator:
 
         Landmark observations are counted by the sensor whose track made the landmark (each
         ledger has its own id range), so a Lidar range to a camera landmark counts for that
-        camera; the others by kind (altimeter, dem_fix, velocity, position_fix).
+        camera; the others by kind (altimeter, dem_fix, velocity, position_fix, attitude).
         """
         bases = sorted((led.id_base, name) for name, led in self.ledgers.items())
         out: dict[str, dict[str, int]] = {}

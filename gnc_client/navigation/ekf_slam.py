@@ -458,12 +458,20 @@ def observe_pinhole(state: NavState, ids, uv_px, intrinsics: M.CameraIntrinsics,
 
 
 def observe_points(state: NavState, ids, points_sensor_m, T_body_sensor: np.ndarray, sigma_range_m: float = 0.1,
-                   sigma_lateral_rad: float = 2e-3, gate_probability: float = 0.99) -> tuple[NavState, UpdateReport]:
-    """Correct with 3-D Lidar points (k,3, sensor frame) of mapped landmarks ``ids``."""
+                   sigma_lateral_rad: float = 2e-3, gate_probability: float = 0.99,
+                   normals_sensor=None) -> tuple[NavState, UpdateReport]:
+    """Correct with 3-D Lidar points (k,3, sensor frame) of mapped landmarks ``ids``.
+
+    ``normals_sensor`` (k,3): the local surface normal at each point, for the along-surface
+    noise of :func:`models.lidar_point_noise`; None: lateral noise across the beam only.
+    """
     ids = np.asarray(ids, np.int64).reshape(-1)
     y = np.asarray(points_sensor_m, float).reshape(-1, 3)
     if y.shape[0] != ids.shape[0]:
         raise ValueError(f"observe_points: {ids.shape[0]} ids but {y.shape[0]} point rows")
+    normals = None if normals_sensor is None else np.asarray(normals_sensor, float).reshape(-1, 3)
+    if normals is not None and normals.shape[0] != ids.shape[0]:
+        raise ValueError(f"observe_points: {ids.shape[0]} ids but {normals.shape[0]} normal rows")
     slots = state.landmark_index(ids)
     finite = _finite_rows(ids, y)
     if not np.all(finite):
@@ -477,7 +485,8 @@ def observe_points(state: NavState, ids, points_sensor_m, T_body_sensor: np.ndar
         zs.append(y[i] - h)
         Hr.append(H_r)
         Hl.append(H_l)
-        Rs.append(M.lidar_point_noise(y[i], sigma_range_m, sigma_lateral_rad))
+        Rs.append(M.lidar_point_noise(y[i], sigma_range_m, sigma_lateral_rad,
+                                      None if normals is None else normals[i]))
     invalid = list(ids[~(finite & (slots >= 0))])
     if not len(use):
         return state, UpdateReport("lidar_point", ids[:0], ids[:0], np.asarray(invalid, np.int64), np.zeros(0))
@@ -603,9 +612,10 @@ class EkfSlam:
                                           self.config.gate_probability)
         return rep
 
-    def observe_points(self, ids, points_sensor_m, T_body_sensor, sigma_range_m=0.1, sigma_lateral_rad=2e-3):
+    def observe_points(self, ids, points_sensor_m, T_body_sensor, sigma_range_m=0.1, sigma_lateral_rad=2e-3,
+                       normals_sensor=None):
         self.state, rep = observe_points(self.state, ids, points_sensor_m, T_body_sensor, sigma_range_m,
-                                         sigma_lateral_rad, self.config.gate_probability)
+                                         sigma_lateral_rad, self.config.gate_probability, normals_sensor)
         return rep
 
     def observe_robot(self, kind, z, H_r, R, H_landmarks=None) -> UpdateReport:

@@ -117,6 +117,111 @@ def lidar_elevation_image(points_sensor_m: np.ndarray, R_scene_sensor: np.ndarra
     return to_uint8(elev)
 
 
+def lidar_relief_image(points_sensor_m: np.ndarray, R_scene_sensor: np.ndarray, sigma_beams: float = 6.0,
+                       levels_per_sigma: float = 40.0, return_spread: bool = False):
+    """Greyscale *local relief* of an organised Lidar frame: the elevation (scene "up" of each point,
+    with the estimated sensor attitude) minus its Gaussian average over ``sigma_beams`` beams, grey
+    128 at zero and ``levels_per_sigma`` grey levels per robust standard deviation of the relief.
+
+    Why not the elevation itself (:func:`lidar_elevation_image`): stretched min-max over a frame
+    that spans a canyon flank, the metre-scale relief a feature detector needs gets a few grey
+    levels, and at 1.3-1.5 km ORB found 0-11 features per frame, whose few matches were 20-70 m
+    apart on the ground. The relief image gives ~1250 features per 128 x 128 frame. The scale is
+    robust (median absolute relief), so frames a second apart that see nearly the same ground get
+    nearly the same grey levels. Holes (NaN) are grey 128 and do not enter the average.
+    ``return_spread``: also that robust spread (metres), to tell relief from range noise.
+    """
+    pts = np.asarray(points_sensor_m, dtype=np.float64)
+    if pts.ndim != 3 or pts.shape[2] != 3:
+        raise ValueError(f"lidar_relief_image: points_sensor_m must be (H, W, 3), got {pts.shape}")
+    if not (np.isfinite(sigma_beams) and sigma_beams > 0):
+        raise ValueError(f"lidar_relief_image: sigma_beams must be > 0, got {sigma_beams!r}")
+    elev = pts @ np.asarray(R_scene_sensor, float)[2, :]
+    ok = np.isfinite(elev)
+    if not ok.any():
+        flat = np.full(elev.shape, 128, np.uint8)
+        return (flat, 0.0) if return_spread else flat
+    values = np.where(ok, elev, 0.0)
+    weight = cv2.GaussianBlur(ok.astype(np.float64), (0, 0), sigma_beams)
+    smooth = cv2.GaussianBlur(values, (0, 0), sigma_beams) / np.maximum(weight, 1e-6)
+    relief = np.where(ok, elev - smooth, 0.0)
+    spread = 1.4826 * float(np.median(np.abs(relief[ok]))) + 1e-6
+    img = np.clip(128.0 + levels_per_sigma * relief / spread, 0, 255).astype(np.uint8)
+    return (img, spread) if return_spread else img
+
+
+def organised_points_at(points_sensor_m: np.ndarray, uv_px: np.ndarray) -> np.ndarray:
+    """Bilinear 3-D point (k, 3) of an organised Lidar frame (H, W, 3) at sub-beam pixels ``uv_px``
+    (k, 2; u = column, v = row); NaN where one of the four beams around is missing.
+
+    The nearest beam is up to 0.7 beam from the keypoint, and each frame's beams hit other ground
+    points: at the true poses of two default-scene descents, the nearest-beam points of a track's
+    two sightings 1 s apart were a median 1.5-2 beams apart, bilinear ones about 1 beam.
+    """
+    pts = np.asarray(points_sensor_m, float)
+    if pts.ndim != 3 or pts.shape[2] != 3:
+        raise ValueError(f"organised_points_at: points_sensor_m must be (H, W, 3), got {pts.shape}")
+    H, W = pts.shape[:2]
+    uv = np.asarray(uv_px, float).reshape(-1, 2)
+    u = np.clip(uv[:, 0], 0.0, max(W - 1 - 1e-9, 0.0))
+    v = np.clip(uv[:, 1], 0.0, max(H - 1 - 1e-9, 0.0))
+    u0 = np.minimum(np.floor(u).astype(np.int64), max(W - 2, 0))
+    v0 = np.minimum(np.floor(v).astype(np.int64), max(H - 2, 0))
+    u1, v1 = np.minimum(u0 + 1, W - 1), np.minimum(v0 + 1, H - 1)
+    fu, fv = (u - u0)[:, None], (v - v0)[:, None]
+    return (pts[v0, u0] * (1 - fu) * (1 - fv) + pts[v0, u1] * fu * (1 - fv)
+            + pts[v1, u0] * (1 - fu) * fv + pts[v1, u1] * fu * fv)
+
+
+def organised_normals(points_sensor_m: np.ndarray, rows, cols, step_px: int = 2) -> np.ndarray:
+    """Unit surface normals (k, 3, sensor frame, facing the sensor) at pixels ``(rows, cols)`` of an
+    organised Lidar frame (H, W, 3), from the cross product of the central differences
+    ``step_px`` beams either side (clamped at the border). NaN where a neighbour is missing.
+    """
+    pts = np.asarray(points_sensor_m, float)
+    if pts.ndim != 3 or pts.shape[2] != 3:
+        raise ValueError(f"organised_normals: points_sensor_m must be (H, W, 3), got {pts.shape}")
+    H, W = pts.shape[:2]
+    r = np.asarray(rows, np.int64).reshape(-1)
+    c = np.asarray(cols, np.int64).reshape(-1)
+    du = pts[r, np.minimum(c + step_px, W - 1)] - pts[r, np.maximum(c - step_px, 0)]
+    dv = pts[np.minimum(r + step_px, H - 1), c] - pts[np.maximum(r - step_px, 0), c]
+    n = np.cross(du, dv)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n = np.where(norm > 0, n / norm, np.nan)
+    flip = np.einsum("ij,ij->i", n, pts[r, c]) > 0
+    n[flip] *= -1.0
+    return n
+
+
+def depth_step_mask(points_sensor_m: np.ndarray, rows, cols, pixel_angle_rad: float, sigma_range_m: float,
+                    step_px: int = 2) -> np.ndarray:
+    """True where pixel ``(rows, cols)`` of an organised Lidar frame sits on a depth step.
+
+    The test is the second difference of the range over ``step_px`` beams either way, in u and v.
+    On any surface the beams meet smoothly it is a fraction of the beam spacing; at an occlusion
+    edge (a canyon rim over the floor) it is the step itself. A keypoint there marks the edge,
+    which moves over the ground as the viewpoint moves, so it is no fixed landmark. Steps over
+    half the spacing ``range * pixel_angle * step_px`` (at least 6 range sigmas) count; a missing
+    neighbour counts as a step too.
+    """
+    pts = np.asarray(points_sensor_m, float)
+    if pts.ndim != 3 or pts.shape[2] != 3:
+        raise ValueError(f"depth_step_mask: points_sensor_m must be (H, W, 3), got {pts.shape}")
+    H, W = pts.shape[:2]
+    rng = np.linalg.norm(pts, axis=2)
+    r = np.asarray(rows, np.int64).reshape(-1)
+    c = np.asarray(cols, np.int64).reshape(-1)
+    r0 = rng[r, c]
+    d2u = rng[r, np.minimum(c + step_px, W - 1)] + rng[r, np.maximum(c - step_px, 0)] - 2.0 * r0
+    d2v = rng[np.minimum(r + step_px, H - 1), c] + rng[np.maximum(r - step_px, 0), c] - 2.0 * r0
+    limit = np.maximum(0.5 * r0 * pixel_angle_rad * step_px, 6.0 * sigma_range_m)
+    with np.errstate(invalid="ignore"):
+        step = ~(np.abs(d2u) <= limit) | ~(np.abs(d2v) <= limit)
+    return step
+
+
 def organise_points(points_sensor_m: np.ndarray, shape: tuple[int, int], hfov_rad: float) -> np.ndarray:
     """Bin an unorganised cloud (N, 3) into an (H, W, 3) grid by beam angle (pinhole-like).
 

@@ -24,8 +24,13 @@ and feeds it from
     the 95 % band.  Inverse depth (Civera 2008) is the upgrade path if camera-only matters.
 * Lidar frames (:meth:`lidar_frame`: ``points_sensor_m`` organised (H, W, 3) or a list (N, 3)
   in the Lidar optical frame; ranges + beam directions convert with :func:`points_from_ranges`):
-  elevation-image features (3-D landmarks, observed as 3-D points), the altimeter (boresight
-  range, median of the 3x3 centre beams) and the ICP velocity aid.
+  features of the local-relief elevation image (:func:`~gnc_client.navigation.features.lidar_relief_image`;
+  3-D landmarks observed as 3-D points, bilinear between the beams around each keypoint, with the
+  point noise slid along the local surface), the altimeter (boresight range, median of the 3x3
+  centre beams) and the ICP velocity aid. A Lidar track feeds the filter only where its last two
+  sightings, each placed with the estimated pose, agree within their noise (a false match moves on
+  the ground), a landmark starts only from such a confirmed track, and frames with no relief above
+  the range noise or where most re-sighted tracks fail give no tracks (:meth:`_lidar_landmark_frame`).
 * the altimeter (:meth:`altimeter`): range along the Lidar boresight to the ground.  The local
   ground height is ``terrain_height_fn(x, y)`` when one is given (an orbital DEM), else the
   mean height of the mapped landmarks within ``altimeter_radius_m`` of the boresight footprint;
@@ -154,6 +159,16 @@ class NavigatorConfig:
     velocity_aid_floor_m_per_s: float = 0.02
     # ICP residuals are spatially correlated (surface resampling), so sigma^2 (J^T J)^-1 is optimistic
     icp_covariance_inflation: float = 6.0
+    # the estimated relative motion's error over one Lidar period, in the two-sighting check of the
+    # Lidar tracks (fusion._lidar_track_check)
+    lidar_track_motion_sigma_m: float = 0.2
+    # Lidar tracks only while the relief image's robust spread is this many range sigmas (on the
+    # default scene: 1.16 at 76 m, 1.9-2.4 from 130 to 190 m up, where tracks were good to
+    # 0.3-0.5 m; 1.0, pure range noise, from 38 m down)
+    lidar_min_relief_sigmas: float = 1.1
+    # ... and only from a frame where this share of the re-sighted tracks pass the two-sighting
+    # check (at the true poses 0.98-1.0 from 76 to 1300 m up, 0.33-0.40 at 12-38 m)
+    lidar_min_track_pass_fraction: float = 0.6
     silent_after_s: float = 2.0             # a sensor with no frame for this long is reported
     # Lidar-to-DEM fix (dem_match): at most one per period; consecutive clouds overlap and see the
     # same DEM error, so each fix's covariance is inflated by dem_fix_inflation
@@ -189,6 +204,7 @@ class NavigatorConfig:
     # the horizontal error grew 4-6 m in the last 40 s in 4 of the 5 worst runs.  Below this extent
     # (the smaller side of the cloud's bounding box, in DEM cells) only the fix's height is used.
     dem_fix_min_extent_cells: float = 16.0
+
 
 
 @dataclass(frozen=True)
@@ -294,6 +310,7 @@ class TerrainRelativeNavigator:
         self._last_frame_t: dict[str, float] = {}
         self._silent: set[str] = set()
         self._lidar_prev: dict | None = None      # last Lidar frame: points, scene pose, t_s
+        self._lidar_track_points: dict[int, np.ndarray] = {}   # Lidar track id -> last sighting (scene)
         self.dem = None                            # dem_match.DemGrid: Lidar-to-DEM fixes when set
         self._last_dem_fix_t_s = -np.inf
         self._dem_bias_t_s = -np.inf
@@ -583,6 +600,7 @@ class TerrainRelativeNavigator:
             self._event(t_s, "dropout", lid.name, f"only {int(valid.sum())} valid returns")
             self._lidar_prev = None
             self.ledgers[lid.name].reset()
+            self._lidar_track_points = {}
             return
         self._frame_seen(lid.name, t_s)
         self._advance_to(t_s)
@@ -596,16 +614,7 @@ class TerrainRelativeNavigator:
             self._icp_velocity(t_s, flat, R_ss, c)
         H, W = grid.shape[:2]
         if self.config.lidar_landmarks:
-            # elevation-image features -> 3-D landmark observations
-            scale = max(1, int(np.ceil(256 / min(H, W))))
-            img = FT.lidar_elevation_image(grid, R_ss)
-            if scale > 1:
-                img = cv2.resize(img, (W * scale, H * scale), interpolation=cv2.INTER_LINEAR)
-            obs = self.ledgers[lid.name].update(img, t_s)
-            uv = obs.uv_px / scale
-            ui = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
-            vi = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
-            self.lidar_tracks(t_s, obs.track_ids, grid[vi, ui])
+            self._lidar_landmark_frame(t_s, grid, R_ss, c)
         # absolute fix on the prior DEM (it contains the altimeter); else the altimeter: centre beams
         if self.dem is not None:
             if t_s - self._last_dem_fix_t_s >= self.config.dem_fix_period_s:
@@ -620,20 +629,101 @@ class TerrainRelativeNavigator:
         self._lidar_prev = {"t_s": t_s, "points_sensor": flat, "points_scene": flat @ R_ss.T + c,
                             "R_scene_sensor": R_ss, "c": c}
 
-    def lidar_tracks(self, t_s: float, track_ids, points_sensor_m) -> E.UpdateReport:
-        """Correct with Lidar feature tracks (3-D points in the Lidar frame) and map new ones."""
+    def _lidar_landmark_frame(self, t_s: float, grid: np.ndarray, R_ss: np.ndarray, c: np.ndarray) -> None:
+        """Features of the Lidar relief image -> 3-D landmark observations, where it shows relief.
+
+        Low down the beams are finer than any relief the range noise lets through, and the
+        features of a noise image are noise: at the true poses of two default descents, below
+        40 m every track between frames 1 s apart was wrong by metres. Below
+        ``lidar_min_relief_sigmas`` range sigmas of relief the frame gives no tracks.
+        """
+        lid = self.lidar
+        H, W = grid.shape[:2]
+        img, relief_m = FT.lidar_relief_image(grid, R_ss, return_spread=True)
+        if relief_m < self.config.lidar_min_relief_sigmas * lid.sigma_range_m:
+            self.ledgers[lid.name].reset()
+            self._lidar_track_points = {}
+            return
+        scale = max(1, int(np.ceil(256 / min(H, W))))
+        if scale > 1:
+            img = cv2.resize(img, (W * scale, H * scale), interpolation=cv2.INTER_LINEAR)
+        obs = self.ledgers[lid.name].update(img, t_s)
+        uv = obs.uv_px / scale
+        ui = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
+        vi = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
+        normals = FT.organised_normals(grid, vi, ui)
+        # A keypoint on an occlusion edge moves over the ground with the viewpoint, and one
+        # next to a missed beam has no normal: both are left out (NaN rows are dropped).
+        normals[FT.depth_step_mask(grid, vi, ui, lid.pixel_angle_rad, lid.sigma_range_m)] = np.nan
+        ids, y = np.asarray(obs.track_ids, np.int64), FT.organised_points_at(grid, uv)
+        seen_before = np.isin(ids, np.fromiter(self._lidar_track_points.keys(), np.int64))
+        keep, confirmed = self._lidar_track_check(ids, y, normals, R_ss, c)
+        n_seen = int(np.count_nonzero(seen_before & np.all(np.isfinite(y), axis=1)))
+        if n_seen and np.count_nonzero(confirmed) < self.config.lidar_min_track_pass_fraction * n_seen:
+            return      # most re-sighted tracks moved on the ground: this frame's matches are not trusted
+        self.lidar_tracks(t_s, ids[keep], y[keep], normals[keep], may_initialise=confirmed[keep])
+
+    def _lidar_track_check(self, ids: np.ndarray, y: np.ndarray, normals: np.ndarray, R_ss: np.ndarray,
+                           c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Which Lidar tracks to use (``keep``) and which may start a landmark (``confirmed``).
+
+        Each sighting is put into the scene with the estimated pose; the filter's relative motion
+        over one Lidar period is good to centimetres (the attitude to arcseconds with a star
+        tracker), so a track whose two sightings land farther apart than their point noise allows
+        (chi-square(3), 99 %) is a false match: at the true poses, half the elevation-image tracks
+        of the default scene were more than two beams off. A sighting that fails is dropped; a
+        landmark starts only from a track whose last two sightings agree.
+        """
+        lid = self.lidar
+        p_scene = y @ R_ss.T + c
+        prev = self._lidar_track_points
+        keep = np.ones(len(ids), bool)
+        confirmed = np.zeros(len(ids), bool)
+        seen = np.array([int(t) in prev for t in ids.tolist()], bool) & np.all(np.isfinite(p_scene), axis=1)
+        if seen.any():
+            k = np.flatnonzero(seen)
+            sig_lat = lid.sigma_keypoint_px * lid.pixel_angle_rad
+            R_pt = M.lidar_point_noise_batch(y[k], lid.sigma_range_m, sig_lat, normals[k])
+            before = np.array([prev[int(t)] for t in ids[k].tolist()])
+            d_s = (p_scene[k] - before) @ R_ss                     # sensor frame
+            S = 2.0 * R_pt + np.eye(3) * self.config.lidar_track_motion_sigma_m**2
+            m2 = np.einsum("ki,ki->k", d_s, np.linalg.solve(S, d_s[..., None])[..., 0])
+            ok = m2 <= M.gate_threshold(3, self.config.filter.gate_probability)
+            keep[k] = ok
+            confirmed[k] = ok
+        self._lidar_track_points = {int(t): p for t, p in zip(ids.tolist(), p_scene) if np.all(np.isfinite(p))}
+        return keep, confirmed
+
+    def lidar_tracks(self, t_s: float, track_ids, points_sensor_m, normals_sensor=None,
+                     may_initialise=None) -> E.UpdateReport:
+        """Correct with Lidar feature tracks (3-D points in the Lidar frame) and map new ones.
+
+        ``normals_sensor`` (k, 3): the surface normal at each point (see
+        :func:`models.lidar_point_noise`); None: the noise is taken across the beam only.
+        ``may_initialise`` (k,) bool: which unmapped tracks may start a landmark (default all).
+        """
         lid = self.lidar
         self._advance_to(t_s)
         ids = np.asarray(track_ids, np.int64).reshape(-1)
         y = np.asarray(points_sensor_m, float).reshape(-1, 3)
+        nrm = None if normals_sensor is None else np.asarray(normals_sensor, float).reshape(-1, 3)
+        if nrm is not None and nrm.shape != y.shape:
+            raise ValueError(f"lidar_tracks: normals_sensor must have shape {y.shape}, got {nrm.shape}")
+        init = np.ones(len(ids), bool) if may_initialise is None else np.asarray(may_initialise, bool).reshape(-1)
+        if init.shape != ids.shape:
+            raise ValueError(f"lidar_tracks: may_initialise must have shape {ids.shape}, got {init.shape}")
         finite = np.all(np.isfinite(y), axis=1)
-        ids, y = ids[finite], y[finite]
+        if nrm is not None:
+            finite &= np.all(np.isfinite(nrm), axis=1)
+        ids, y, init = ids[finite], y[finite], init[finite]
+        nrm = None if nrm is None else nrm[finite]
         sig_lat = lid.sigma_keypoint_px * lid.pixel_angle_rad
         mapped = self.state.landmark_index(ids) >= 0
         self.state, rep = E.observe_points(self.state, ids[mapped], y[mapped], lid.T_body_sensor, lid.sigma_range_m,
-                                           sig_lat, self.config.filter.gate_probability)
+                                           sig_lat, self.config.filter.gate_probability,
+                                           None if nrm is None else nrm[mapped])
         self.reports.append(rep)
-        new = np.flatnonzero(~mapped)
+        new = np.flatnonzero(~mapped & init)
         n_free = min(E.free_slots(self.state, self.config.filter.max_landmarks), self.config.max_new_landmarks_per_frame)
         if len(new) and n_free:
             # spread in beam-angle space, nearest first
@@ -648,7 +738,7 @@ class TerrainRelativeNavigator:
                 P_.append(p)
                 GR.append(G_R)
                 GW.append(G_w)
-                RW.append(M.lidar_point_noise(y[i], lid.sigma_range_m, sig_lat))
+                RW.append(M.lidar_point_noise(y[i], lid.sigma_range_m, sig_lat, None if nrm is None else nrm[i]))
             self.state = E.add_landmarks(self.state, ids[pick], np.array(P_), np.array(GR), np.array(GW),
                                          np.array(RW), t_s)
         self._prune(t_s)

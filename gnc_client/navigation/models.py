@@ -19,6 +19,7 @@ Inverse models (landmark initialisation, paper eqs. (16)-(22)) return ``p = g(R,
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -171,13 +172,59 @@ def lidar_point_model(position_m, R_scene_body, landmark_m, T_body_sensor):
     return x_s, H_r, J_l
 
 
-def lidar_point_noise(x_s: np.ndarray, sigma_range_m: float, sigma_lateral_rad: float) -> np.ndarray:
-    """Noise of a Lidar point: ``sigma_range_m`` along the beam, ``range * sigma_lateral_rad`` across it
-    (the lateral term carries the keypoint localisation error on the elevation image)."""
-    r = float(np.linalg.norm(x_s))
-    u = x_s / max(r, 1e-9)
+#: smallest |cos| between a beam and the local surface normal in :func:`lidar_point_noise`: at 75 deg
+#: incidence a keypoint error already slides the point 3.9x its lateral size along the beam, and
+#: normals estimated from neighbouring beams are not good enough to trust grazing geometry further
+MIN_COS_INCIDENCE = 0.26
+
+
+def lidar_point_noise(x_s: np.ndarray, sigma_range_m: float, sigma_lateral_rad: float,
+                      normal_s: np.ndarray | None = None) -> np.ndarray:
+    """Noise of a Lidar point: ``sigma_range_m`` along the beam plus the keypoint localisation error
+    on the elevation image, ``sigma_lateral_rad`` of beam angle.
+
+    Without ``normal_s`` the angle error moves the point ``range * sigma_lateral_rad`` across the
+    beam only. With the local surface normal (sensor frame) it moves the point *along the surface*:
+    a beam turned by ``du`` meets the plane at ``r (I - u n^T / (u.n)) du``, so on ground seen at
+    incidence ``a`` the point also slides ``tan(a)`` times as far along the beam. On a slant view of
+    a slope that term is metres where the range noise is centimetres, and leaving it out made the
+    filter's gate reject nearly every Lidar track.
+    """
+    x = np.asarray(x_s, float).reshape(3)
+    r = float(np.linalg.norm(x))
+    u = x / max(r, 1e-9)
     s_lat2 = (r * sigma_lateral_rad) ** 2
-    return s_lat2 * np.eye(3) + (sigma_range_m**2 - s_lat2) * np.outer(u, u)
+    if normal_s is None:
+        return s_lat2 * np.eye(3) + (sigma_range_m**2 - s_lat2) * np.outer(u, u)
+    n = np.asarray(normal_s, float).reshape(3)
+    n_norm = float(np.linalg.norm(n))
+    if not (np.isfinite(n_norm) and n_norm > 0):
+        raise ValueError(f"lidar_point_noise: normal_s must be a finite non-zero vector, got {normal_s!r}")
+    n = n / n_norm
+    c = float(u @ n)
+    c = math.copysign(max(abs(c), MIN_COS_INCIDENCE), c if c != 0 else 1.0)
+    A = np.eye(3) - np.outer(u, n) / c       # A u = 0: only the angle error across the beam moves it
+    return s_lat2 * (A @ A.T) + sigma_range_m**2 * np.outer(u, u)
+
+
+def lidar_point_noise_batch(x_s: np.ndarray, sigma_range_m: float, sigma_lateral_rad: float,
+                            normals_s: np.ndarray) -> np.ndarray:
+    """:func:`lidar_point_noise` for k points at once, (k,3) -> (k,3,3); a NaN normal row: across the beam."""
+    x = np.asarray(x_s, float).reshape(-1, 3)
+    nrm = np.asarray(normals_s, float).reshape(-1, 3)
+    r = np.linalg.norm(x, axis=1)
+    u = x / np.maximum(r, 1e-9)[:, None]
+    s_lat2 = (r * sigma_lateral_rad) ** 2
+    uu = np.einsum("ki,kj->kij", u, u)
+    across = s_lat2[:, None, None] * np.eye(3) + (sigma_range_m**2 - s_lat2)[:, None, None] * uu
+    has = np.all(np.isfinite(nrm), axis=1) & (np.linalg.norm(np.nan_to_num(nrm), axis=1) > 0)
+    n = np.where(has[:, None], np.nan_to_num(nrm), [0.0, 0.0, 1.0])
+    n = n / np.linalg.norm(n, axis=1, keepdims=True)
+    c = np.einsum("ki,ki->k", u, n)
+    c = np.copysign(np.maximum(np.abs(c), MIN_COS_INCIDENCE), np.where(c != 0, c, 1.0))
+    A = np.eye(3) - np.einsum("ki,kj->kij", u, n) / c[:, None, None]
+    along = s_lat2[:, None, None] * np.einsum("kij,klj->kil", A, A) + sigma_range_m**2 * uu
+    return np.where(has[:, None, None], along, across)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -173,3 +173,73 @@ def test_camera_frames_end_to_end_through_navigator():
     err = np.linalg.norm(nav.state.position_m - traj.position(nav.state.t_s))
     assert err < 3.0
     assert np.all(np.isfinite(nav.state.covariance))
+
+
+def test_organised_normals_of_a_tilted_plane():
+    """Beams on a pinhole grid hitting the plane n.x = d > 0: the normals at interior and border
+    pixels are -n (the side facing the sensor) to 1e-9, and NaN where a neighbour beam missed."""
+    H, W, f = 40, 50, 60.0
+    n = np.array([0.2, -0.3, -1.0])
+    n /= np.linalg.norm(n)
+    d = -300.0 * n[2]
+    v, u = np.mgrid[0:H, 0:W]
+    rays = np.stack([(u - W / 2) / f, (v - H / 2) / f, np.ones((H, W))], axis=-1)
+    pts = rays * (d / (rays @ n))[..., None]
+    rows, cols = np.array([0, 10, 39, 20]), np.array([0, 25, 49, 3])
+    got = F.organised_normals(pts, rows, cols)
+    np.testing.assert_allclose(got, np.tile(-n, (4, 1)), atol=1e-9)
+    pts[10, 27] = np.nan
+    assert np.all(np.isnan(F.organised_normals(pts, [10], [25])))
+    with pytest.raises(ValueError, match="organised_normals"):
+        F.organised_normals(pts[..., :2], rows, cols)
+
+
+def test_depth_step_mask_finds_an_occlusion_edge():
+    """A floor 300 m down with a 40 m step half-way across the image: pixels at the edge are
+    steps, pixels on either flat side and near a sloped but smooth surface are not."""
+    H, W, f = 32, 32, 90.0
+    v, u = np.mgrid[0:H, 0:W]
+    rays = np.stack([(u - W / 2) / f, (v - H / 2) / f, np.ones((H, W))], axis=-1)
+    depth = np.where(u < 16, 300.0, 260.0)
+    pts = rays * depth[..., None]
+    pix = 1.0 / f
+    mask = F.depth_step_mask(pts, [10, 10, 10, 10], [15, 16, 5, 28], pix, 0.05)
+    assert mask.tolist() == [True, True, False, False]
+    tilted = rays * (300.0 / (rays @ np.array([0.3, 0.0, 1.0])))[..., None]   # a 17 deg slope
+    assert not F.depth_step_mask(tilted, [5, 16, 30], [5, 16, 30], pix, 0.05).any()
+    pts[10, 7] = np.nan                                                      # a missed beam next door
+    assert F.depth_step_mask(pts, [10], [5], pix, 0.05).all()
+
+
+def test_lidar_relief_image_is_the_local_relief_with_a_robust_scale():
+    """A tilted plane with one 2 m mound: the tilt (which min-max stretching gives all the grey
+    levels) is taken out, the mound stands out, flat parts sit at 128, holes are 128."""
+    n = 64
+    v, u = np.mgrid[0:n, 0:n].astype(float)
+    x, y = (u - n / 2) * 1.0, (v - n / 2) * 1.0
+    z_up = 0.3 * x + 2.0 * np.exp(-((x - 5) ** 2 + (y + 3) ** 2) / 8.0) + 0.02 * np.sin(1.7 * x) * np.cos(1.3 * y)
+    # sensor looking straight down: sensor z = -up, so the "up" row of R_scene_sensor is (0, 0, -1)
+    grid = np.stack([x, y, 500.0 - z_up], axis=2)
+    R_ss = np.diag([1.0, -1.0, -1.0])
+    grid[10, 10] = np.nan
+    img = F.lidar_relief_image(grid, R_ss)
+    assert img.dtype == np.uint8 and img.shape == (n, n)
+    assert img[10, 10] == 128
+    mound = img[int(n / 2 - 3), int(n / 2 + 5)]
+    assert mound == 255                        # many robust sigmas above its surroundings
+    far = img[14:22, 14:24]                    # inside, away from the mound and the edges
+    assert abs(float(np.median(far)) - 128) < 10      # the tilt is gone
+    ramp = F.lidar_elevation_image(grid, R_ss)
+    assert np.ptp(ramp[14:22, 14:24]) > 20       # where min-max stretching shows the tilt
+    with pytest.raises(ValueError, match="sigma_beams"):
+        F.lidar_relief_image(grid, R_ss, sigma_beams=0.0)
+
+
+def test_organised_points_at_interpolates_and_marks_holes():
+    n = 8
+    v, u = np.mgrid[0:n, 0:n].astype(float)
+    grid = np.stack([u, 2 * v, 100 + u + v], axis=2)
+    p = F.organised_points_at(grid, np.array([[2.25, 3.5], [0.0, 0.0], [7.0, 7.0]]))
+    np.testing.assert_allclose(p, [[2.25, 7.0, 105.75], [0, 0, 100], [7, 14, 114]], atol=1e-12)
+    grid[4, 3] = np.nan
+    assert np.all(np.isnan(F.organised_points_at(grid, np.array([[2.5, 3.5]]))))

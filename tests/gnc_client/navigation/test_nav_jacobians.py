@@ -175,3 +175,48 @@ def test_attitude_model_jacobian(geom):
     f = lambda dx: -M.attitude_residual(R_meas, perturb(p, R, dx)[1])
     np.testing.assert_allclose(H, num_jac(f, np.zeros(15)), atol=2.5e-4)
     np.testing.assert_allclose(M.attitude_residual(R_meas, R), [2e-4, -1e-4, 3e-4], atol=1e-12)
+
+
+def test_lidar_point_noise_on_a_slant_plane_matches_monte_carlo():
+    """A keypoint error of sigma_lateral_rad turns the beam; the point then slides along the ground
+    plane, not across the beam. Monte-Carlo intersections of turned beams with a plane seen 60 deg
+    off its normal agree with the model to 2 % per axis (tolerance in metres below)."""
+    rng = np.random.default_rng(11)
+    n = np.array([0.0, np.sin(np.radians(60.0)), -np.cos(np.radians(60.0))])   # sensor frame
+    x = np.array([0.0, 0.0, 500.0])                                              # boresight point
+    d = float(n @ x)
+    sig_lat, sig_r = 2.7e-3, 0.05
+    k = 200_000
+    du = rng.normal(scale=sig_lat, size=(k, 2))
+    beams = np.column_stack([du, np.ones(k)])
+    beams /= np.linalg.norm(beams, axis=1, keepdims=True)
+    hits = beams * (d / (beams @ n))[:, None] + rng.normal(scale=sig_r, size=(k, 1)) * beams
+    emp = np.cov((hits - x).T)
+    model = M.lidar_point_noise(x, sig_r, sig_lat, normal_s=n)
+    sd_emp, sd_model = np.sqrt(np.diag(emp)), np.sqrt(np.diag(model))
+    # across the slope 1.35 m, along the beam tan(60) x that = 2.3 m; range noise alone is 0.05 m
+    assert sd_model[2] == pytest.approx(np.hypot(np.tan(np.radians(60.0)) * 500 * sig_lat, sig_r), rel=1e-6)
+    np.testing.assert_allclose(sd_model, sd_emp, rtol=0.02, atol=0.005)
+    assert abs(model[1, 2] - emp[1, 2]) < 0.02 * np.sqrt(emp[1, 1] * emp[2, 2])
+    # the old across-the-beam model would put the along-beam spread at the range noise
+    assert M.lidar_point_noise(x, sig_r, sig_lat)[2, 2] == pytest.approx(sig_r**2)
+    with pytest.raises(ValueError, match="normal_s"):
+        M.lidar_point_noise(x, sig_r, sig_lat, normal_s=np.zeros(3))
+
+
+def test_lidar_point_noise_at_grazing_incidence_is_bounded():
+    x = np.array([0.0, 0.0, 100.0])
+    grazing = M.lidar_point_noise(x, 0.05, 1e-3, normal_s=np.array([1.0, 0.0, 0.0]))   # beam along the plane
+    assert np.all(np.isfinite(grazing))
+    assert np.sqrt(grazing[0, 0]) <= 100 * 1e-3 * (1 + 1 / M.MIN_COS_INCIDENCE ** 2) ** 0.5 + 1e-9
+
+
+def test_lidar_point_noise_batch_equals_the_single_model():
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(6, 3)) + np.array([0.0, 0.0, 300.0])
+    n = rng.normal(size=(6, 3))
+    n[2] = np.nan
+    batch = M.lidar_point_noise_batch(x, 0.05, 2e-3, n)
+    for k in range(6):
+        single = M.lidar_point_noise(x[k], 0.05, 2e-3, None if k == 2 else n[k])
+        np.testing.assert_allclose(batch[k], single, rtol=1e-12, atol=1e-15)

@@ -372,3 +372,61 @@ def test_star_tracker_bounds_attitude_error_and_stays_consistent():
     # the terrain alone leaves 0.25 deg (median 917 arcsec)
     assert np.median(np.linalg.norm(without[late], axis=1)) > 10 * np.median(np.linalg.norm(errs[late], axis=1))
     assert in_band(nis, LO3, HI3) >= 0.8
+
+
+def test_lidar_two_sighting_check_drops_a_false_match_and_confirms_the_rest():
+    """Two Lidar frames of the same ground from the same (estimated) pose: tracks whose sightings
+    agree are kept and may start landmarks; one whose second sighting lies 60 m away on the ground
+    (a false match) is dropped; a track seen for the first time is kept but may not start one."""
+    rng = np.random.default_rng(5)
+    traj = S.Trajectory()
+    nav, _, _ = S.make_navigator(traj, rng, lidar=True)
+    st = nav.state
+    T = nav.lidar.T_body_sensor
+    R_ss = st.R_scene_body @ T[:3, :3]
+    c = st.position_m + st.R_scene_body @ T[:3, 3]
+    y = np.array([[5.0, -3.0, 600.0], [-20.0, 10.0, 590.0], [12.0, 30.0, 610.0]])
+    normals = np.tile([0.0, 0.0, -1.0], (3, 1))
+    keep, confirmed = nav._lidar_track_check(np.array([1, 2, 3]), y, normals, R_ss, c)
+    assert keep.all() and not confirmed.any()            # nothing to compare with yet
+    y2 = y + rng.normal(scale=0.05, size=y.shape)
+    y2[2, 0] += 60.0       # track 3 jumped to other ground (beams here are 6.7 m apart at 610 m)
+    y2 = np.vstack([y2, [[0.0, 0.0, 605.0]]])
+    keep, confirmed = nav._lidar_track_check(np.array([1, 2, 3, 4]), y2, np.tile([0.0, 0.0, -1.0], (4, 1)), R_ss, c)
+    assert keep.tolist() == [True, True, False, True]
+    assert confirmed.tolist() == [True, True, False, False]
+
+
+def test_lidar_tracks_start_landmarks_only_where_allowed():
+    rng = np.random.default_rng(6)
+    traj = S.Trajectory()
+    nav, _, _ = S.make_navigator(traj, rng, lidar=True)
+    y = np.array([[5.0, -3.0, 600.0], [-20.0, 10.0, 590.0], [12.0, 30.0, 610.0]])
+    nav.lidar_tracks(0.0, np.array([10, 11, 12]) + 10_000_000, y, may_initialise=np.array([False, True, False]))
+    assert nav.state.n_landmarks == 1
+    with pytest.raises(ValueError, match="may_initialise"):
+        nav.lidar_tracks(0.0, np.array([1, 2]), y[:2], may_initialise=np.array([True]))
+
+
+def test_lidar_frame_without_relief_above_the_range_noise_gives_no_tracks():
+    """A flat plane under 0.1 m range noise (the mount's sigma): the relief image is noise, so no
+    Lidar landmark is observed or started; the same frame over the analytic terrain gives tracks."""
+    rng = np.random.default_rng(8)
+    traj = S.Trajectory()
+    counts = {}
+    for name, terrain in (("flat", None), ("terrain", S.AnalyticTerrain(rng))):
+        nav, _, _ = S.make_navigator(traj, rng, lidar=True, lidar_landmarks=True, velocity_aid=False)
+        for k, t in enumerate((0.5, 1.0, 1.5)):
+            nav.imu(t, np.array([0.0, 0.0, S.G_ENCELADUS]), np.zeros(3))
+            if terrain is None:
+                v, u = np.mgrid[0:64, 0:64]
+                ang = np.radians(40) / 64
+                d = np.stack([(u - 31.5) * ang, (v - 31.5) * ang, np.ones((64, 64))], axis=2)
+                grid = d * 600.0 + rng.normal(scale=0.1, size=(64, 64, 1)) * d / np.linalg.norm(d, axis=2, keepdims=True)
+            else:
+                grid = S.lidar_grid(traj, t, terrain, S.T_BODY_LIDAR, (64, 64), np.radians(40), rng)
+            nav.lidar_frame(t, grid)
+        counts[name] = sum(len(r.accepted_ids) + len(r.rejected_ids) for r in nav.reports if r.kind == "lidar_point")
+        counts[name + "_landmarks"] = nav.state.n_landmarks
+    assert counts["flat"] == 0 and counts["flat_landmarks"] == 0
+    assert counts["terrain_landmarks"] > 0

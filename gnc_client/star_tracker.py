@@ -65,11 +65,10 @@ class StarTrackerParams:
 
     def __post_init__(self) -> None:
         o = "StarTrackerParams"
-        for name in ("rate_hz", "sigma_cross_boresight_arcsec", "sigma_roll_arcsec", "boresight_tilt_deg",
-                     "sun_exclusion_deg", "dropout_probability", "fail_after_s"):
-            v = getattr(self, name)
+        for f in dataclasses.fields(self):      # every field is a number
+            v = getattr(self, f.name)
             if not (isinstance(v, (int, float)) and math.isfinite(v)):
-                raise ValueError(f"{o}.{name} must be a finite number, got {v!r}")
+                raise ValueError(f"{o}.{f.name} must be a finite number, got {v!r}")
         if self.rate_hz <= 0:
             raise ValueError(f"{o}.rate_hz must be > 0, got {self.rate_hz!r}")
         for name in ("sigma_cross_boresight_arcsec", "sigma_roll_arcsec", "sun_exclusion_deg", "fail_after_s"):

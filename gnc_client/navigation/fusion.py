@@ -198,6 +198,14 @@ class NavigatorConfig:
     # itself, a fix every 2 s re-used the filter's attitude knowledge as if new: low in the
     # descent the attitude became over-confident (seed 3951233564: median NEES 79 below 50 m).
     dem_fix_tilt_prior_scale: float = 3.0
+    # ... but never under this: the fitted tilt also takes the DEM's own correlated height error
+    # (1 m over 16 m patches tilts a fit over a few hundred metres by tenths of a degree), not only
+    # the attitude's. With a star tracker the attitude sigma is arcseconds, the prior then pinned
+    # the tilt, and that DEM tilt went into the horizontal fix: the filter became over-confident
+    # at altitude (default seed 4150813551: 5-8 m off against a 1.8-2.7 m sigma from 75 to 150 s,
+    # 6.3 m at touchdown). With 0.2 deg (what the attitude sigma was without a tracker) the same
+    # seed was 0.5 m off at 165 s with NEES in band 90 % of the flight.
+    dem_fix_tilt_floor_rad: float = float(np.radians(0.2))
     dem_fix_max_rejects: int = 3            # consecutive gate failures before the position is widened
     # Low in the descent the cloud covers a few DEM cells (a 20 deg Lidar at 100 m: 9 cells of 4 m),
     # where a horizontal registration on a 1 m-noisy DEM is a guess: on the 10-run default campaign
@@ -831,8 +839,9 @@ class TerrainRelativeNavigator:
         c = st.position_m + Rsb @ T[:3, 3]
         pts = np.asarray(points_sensor_m, float).reshape(-1, 3) @ R_ss.T + c
         sig = float(np.sqrt(np.max(np.linalg.eigvalsh(st.position_covariance[:2, :2]))))
-        tilt_sigma_rad = (self.config.dem_fix_tilt_prior_scale
-                          * float(np.sqrt(np.max(np.linalg.eigvalsh(st.attitude_covariance))))
+        tilt_sigma_rad = (max(self.config.dem_fix_tilt_prior_scale
+                              * float(np.sqrt(np.max(np.linalg.eigvalsh(st.attitude_covariance)))),
+                              self.config.dem_fix_tilt_floor_rad)
                           if self.config.dem_fix_tilt else 0.0)
         fix = match_cloud(pts, st.position_m, self.dem, sig, n_sigma=self.config.dem_fix_n_sigma,
                           tilt_sigma_rad=tilt_sigma_rad)

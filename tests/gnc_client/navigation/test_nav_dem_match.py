@@ -155,3 +155,35 @@ def test_tilt_aware_fit_agrees_with_its_attitude_jacobian(dem):
     assert abs(fix.offset_m[2] - dp[2]) < 0.3
     with pytest.raises(ValueError, match="tilt_sigma_rad"):
         match_cloud(est, body - dp, dem, sigma_xy_m=17.0, tilt_sigma_rad=-1.0)
+
+
+@pytest.mark.parametrize("floor_rad, expected_rad", [(np.radians(0.2), np.radians(0.2)), (0.0, 3e-5)])
+def test_the_dem_fix_tilt_prior_never_falls_under_its_floor(dem, monkeypatch, floor_rad, expected_rad):
+    """With a star tracker's arcsecond attitude sigma (1e-5 rad) the tilt prior would be 3e-5 rad
+    and pin the fitted tilt, which also carries the DEM's own error; the floor keeps it free."""
+    from gnc_client.navigation import ekf_slam as E
+    from gnc_client.navigation import fusion as FU
+    from gnc_client.navigation.geometry import matrix_to_quat
+
+    from . import synthetic as S
+
+    from gnc_client.navigation import dem_match as DM
+
+    seen = {}
+    real = DM.match_cloud
+
+    def spy(*args, **kwargs):
+        seen["tilt_sigma_rad"] = kwargs["tilt_sigma_rad"]
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(DM, "match_cloud", spy)
+    rng = np.random.default_rng(4)
+    R = S.nadir_attitude(0.0)
+    c_true = np.array([120.0, -80.0, 600.0])
+    sensor_pts = (_cloud(rng, centre=c_true[:2], half=200.0, noise_m=0.05) - c_true) @ R
+    st = E.initial_state(0.0, c_true, [0, 0, 0], matrix_to_quat(R), sigma_position_m=5.0, sigma_attitude_rad=1e-5)
+    nav = FU.TerrainRelativeNavigator(st, S.gravity, [], lidar=FU.LidarMount("lidar", np.eye(4), np.radians(20)),
+                                      config=FU.NavigatorConfig(dem_fix_bias=False, dem_fix_tilt_floor_rad=floor_rad))
+    nav.dem = dem
+    nav.dem_fix(0.0, sensor_pts)
+    assert seen["tilt_sigma_rad"] == pytest.approx(expected_rad, rel=1e-6)

@@ -214,7 +214,6 @@ class NavigatorConfig:
     dem_fix_min_extent_cells: float = 16.0
 
 
-
 @dataclass(frozen=True)
 class NavEstimate:
     t_s: float

@@ -55,11 +55,16 @@ def R_body_tracker(boresight_tilt_deg: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class StarTrackerParams:
+    """The tracker's parameters, by the names of ``[sensors.star_tracker]``."""
+
     rate_hz: float = 2.0
+    # white noise (1 sigma) about the two axes across the boresight, and about the boresight
     sigma_cross_boresight_arcsec: float = 10.0
     sigma_roll_arcsec: float = 60.0
+    # the boresight: body +z (up in hover) tilted toward body -x, away from the plume-lit horizon
     boresight_tilt_deg: float = 30.0
     sun_exclusion_deg: float = 30.0
+    # outages: a random one per sample, and a permanent one from fail_after_s (fault injection)
     dropout_probability: float = 0.0
     fail_after_s: float = 1e9
 

@@ -94,6 +94,7 @@ __all__ = [
     "gravitational_acceleration_m_per_s2",
     "gravity_gradient_per_s2",
     "jacobi_constant_m2_per_s2",
+    "mean_thrust_over_step_N",
     "non_thrust_acceleration_m_per_s2",
     "rk4_step",
     "throttle_response_N",
@@ -503,20 +504,14 @@ def rk4_step(state: TruthState, thrust_scene_N, dt_s: float, params: DynamicsPar
     vehicle, gravity = params.vehicle, params.gravity
     cmd = np.asarray(thrust_scene_N, dtype=float).reshape(3)
     mag = math.sqrt(float(cmd @ cmd))
-    on = (mag > 0.0) if engine_on is None else bool(engine_on)
-    if state.mass_kg <= vehicle.dry_mass_kg:
-        on = False  # empty tank
+    on = _engine_lit(state, mag, engine_on, vehicle)
     direction = cmd / mag if mag > 0.0 else None
     omega = attitude_rate_step_rad_per_s(state.attitude_wxyz, state.angular_velocity_rad_per_s,
                                          direction, vehicle, dt_s)
 
     tau = np.array([0.0, 0.5 * dt_s, dt_s])
-    if on:
-        target = engine_target_N(mag, True, vehicle)
-        thrust0 = max(state.thrust_N, vehicle.thrust_min_N)  # relight at minimum throttle
-        mags = throttle_response_N(thrust0, target, vehicle.throttle_time_constant_s, tau)
-    else:
-        mags = np.zeros(3)
+    thrust0, target = _throttle_step_N(state, mag, on, vehicle)
+    mags = throttle_response_N(thrust0, target, vehicle.throttle_time_constant_s, tau) if on else np.zeros(3)
     q_tau = quat_integrate(state.attitude_wxyz, omega, tau)  # (3 stage times, 4)
     thrust_tau = mags[:, None] * quat_rotate(q_tau, vehicle.thrust_axis_body)  # (3 stage times, 3)
 
@@ -536,6 +531,51 @@ def rk4_step(state: TruthState, thrust_scene_N, dt_s: float, params: DynamicsPar
     v1 = v0 + (h / 6.0) * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
     m1 = m0 + (h / 6.0) * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
     return TruthState(state.t_s + dt_s, r1, v1, q_tau[2], omega, m1, float(mags[2]))
+
+
+def _engine_lit(state: TruthState, command_magnitude_N: float, engine_on: bool | None,
+                vehicle: VehicleParams) -> bool:
+    on = (command_magnitude_N > 0.0) if engine_on is None else bool(engine_on)
+    return on and state.mass_kg > vehicle.dry_mass_kg  # an empty tank cannot fire
+
+
+def _throttle_step_N(state: TruthState, command_magnitude_N: float, on: bool,
+                     vehicle: VehicleParams) -> tuple[float, float]:
+    """(thrust at the step's start, throttle target) of one step; (0, 0) with the engine off."""
+    if not on:
+        return 0.0, 0.0
+    return (max(state.thrust_N, vehicle.thrust_min_N),  # relight at minimum throttle
+            engine_target_N(command_magnitude_N, True, vehicle))
+
+
+def mean_thrust_over_step_N(state: TruthState, thrust_scene_N, dt_s: float, vehicle: VehicleParams,
+                            n_parts: int, engine_on: bool | None = None) -> np.ndarray:
+    """(n_parts,) mean thrust magnitude over each equal part of the step :func:`rk4_step` takes.
+
+    An accelerometer integrates: each of its samples is the mean specific force over its period
+    (the delta-v it counted over the period), not the value at the period's end. Sampling the
+    lagged thrust at the end of each 0.1 s step instead put (dt / 2) x (the change in thrust
+    acceleration) into the navigation's velocity at every throttle change: 0.02-0.03 m/s at the
+    terminal braking, five times the filter's velocity sigma. The mean of the first-order lag
+    over [a, b] is closed form: target + (T0 - target) tau (exp(-a / tau) - exp(-b / tau)) / (b - a).
+    """
+    if not dt_s > 0.0:
+        raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
+    if int(n_parts) < 1:
+        raise ValueError(f"n_parts must be >= 1, got {n_parts!r}")
+    cmd = np.asarray(thrust_scene_N, dtype=float).reshape(3)
+    mag = math.sqrt(float(cmd @ cmd))
+    on = _engine_lit(state, mag, engine_on, vehicle)
+    n = int(n_parts)
+    if not on:
+        return np.zeros(n)
+    thrust0, target = _throttle_step_N(state, mag, on, vehicle)
+    tc = vehicle.throttle_time_constant_s
+    if tc <= 0.0:
+        return np.full(n, target)
+    edges = np.linspace(0.0, dt_s, n + 1)
+    decay = np.exp(-edges / tc)
+    return target + (thrust0 - target) * tc * (decay[:-1] - decay[1:]) / np.diff(edges)
 
 
 class TruthDynamics:

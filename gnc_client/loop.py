@@ -45,6 +45,7 @@ from . import hazard as hda
 from .client import RemoteError, SensorClient, TruthClient
 from .control import Controller, ControllerParams, ReferenceTrajectory, terminal_gate_point_m
 from .dynamics import DynamicsParams, GravityModel, ThrustCommand, TruthDynamics, TruthState, VehicleParams
+from .dynamics import mean_thrust_over_step_N
 from .dynamics import T_scene_sensor as truth_T_scene_sensor
 from .dynamics import sensor_motion as truth_sensor_motion
 from .embedded_server import EmbeddedServer, ServerAddress
@@ -584,6 +585,7 @@ class LandingSimulation:
                 st.failure_reason = "fuel exhausted"
                 self.event("failure", reason="fuel exhausted")
         # 2. truth propagation
+        truth_before = st.truth
         with _Timer(st, "truth"):
             st.truth = self.dynamics.step(command, dt)
         st.t_s = st.truth.t_s
@@ -596,8 +598,11 @@ class LandingSimulation:
         f_sum = np.zeros(3)
         w_sum = np.zeros(3)
         with _Timer(st, "imu"):
-            for _ in range(n_imu):
-                sample = self.imu.sample(st.truth)
+            # each sample sees the mean thrust of its own period (an accelerometer integrates)
+            thrust_N = mean_thrust_over_step_N(truth_before, command.thrust_scene_N, dt, self.vehicle, n_imu,
+                                               command.engine_on)
+            for k in range(n_imu):
+                sample = self.imu.sample(dataclasses.replace(st.truth, thrust_N=float(thrust_N[k])))
                 f_sum += sample.specific_force_m_per_s2
                 w_sum += sample.angular_rate_rad_per_s
         with _Timer(st, "navigation.imu"):

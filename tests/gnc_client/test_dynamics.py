@@ -19,6 +19,7 @@ from gnc_client.dynamics import (
     gravitational_acceleration_m_per_s2,
     gravity_gradient_per_s2,
     jacobi_constant_m2_per_s2,
+    mean_thrust_over_step_N,
     rk4_step,
     translational_derivative,
     translational_jacobian,
@@ -154,6 +155,35 @@ def test_throttle_lag_step_response():
     m = np.array([o.mass_kg for o in out])
     np.testing.assert_allclose(m, 1000.0 - burnt * veh.mass_flow_per_thrust_kg_per_N_s, atol=1e-9)
 
+
+
+@pytest.mark.parametrize("n_parts", [1, 10])
+def test_mean_thrust_over_a_step_gives_the_truth_delta_v(n_parts):
+    """An integrating accelerometer's samples over one step add up to the truth's delta-v.
+
+    Free space, upright, a throttle step from 100 N to 900 N with a 0.1 s lag over a 0.1 s step:
+    the thrust at the step's end is 605.7 N, its mean 416 N; sampling the end value put 0.02 m/s
+    per throttle change into the navigation."""
+    veh = _vehicle(thrust_min_N=100.0, throttle_time_constant_s=0.1)
+    params = DynamicsParams(veh, GravityModel.free_space())
+    s0 = TruthState.upright(0.0, np.zeros(3), np.zeros(3), 1000.0, thrust_N=100.0)
+    dt = 0.1
+    s1 = rk4_step(s0, [0.0, 0.0, 900.0], dt, params)
+    means = mean_thrust_over_step_N(s0, [0.0, 0.0, 900.0], dt, veh, n_parts)
+    assert means.shape == (n_parts,) and np.all(np.diff(means) > 0)
+    # the truth's RK4 is Simpson's rule on the exponential lag here: 2e-5 m/s off the exact mean
+    dv_imu = float(np.mean(means)) * dt / (0.5 * (s0.mass_kg + s1.mass_kg))
+    assert abs(dv_imu - s1.velocity_m_per_s[2]) < 5e-5
+    assert abs(s1.thrust_N * dt / s1.mass_kg - s1.velocity_m_per_s[2]) > 0.015  # the end value is wrong
+    # the engine off, or an empty tank: no thrust; no lag: the target throughout
+    assert np.all(mean_thrust_over_step_N(s0, np.zeros(3), dt, veh, n_parts) == 0.0)
+    assert np.all(mean_thrust_over_step_N(s0, [0, 0, 900.0], dt, veh, n_parts, engine_on=False) == 0.0)
+    dry = TruthState.upright(0.0, np.zeros(3), np.zeros(3), veh.dry_mass_kg, thrust_N=300.0)
+    assert np.all(mean_thrust_over_step_N(dry, [0, 0, 900.0], dt, veh, n_parts) == 0.0)
+    np.testing.assert_allclose(mean_thrust_over_step_N(s0, [0, 0, 900.0], dt, _vehicle(thrust_min_N=100.0), n_parts),
+                               900.0)
+    with pytest.raises(ValueError, match="n_parts"):
+        mean_thrust_over_step_N(s0, [0, 0, 900.0], dt, veh, 0)
 
 def test_engine_bounds_off_state_and_relight():
     veh = _vehicle(thrust_min_N=100.0, thrust_max_N=800.0)

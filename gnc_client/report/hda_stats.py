@@ -26,7 +26,7 @@ Three more views of the fused map separate what limits it:
   misplacement in the maps above 300 m of the session-6 campaign. The registration takes out
   all of it, whatever its source, and measures the detection alone.
 
-With a star tracker (``[sensors.star_tracker]``, off by default; see the scene's comment) the
+With a star tracker (``[sensors.star_tracker]``, on in the default scenes since session 9) the
 attitude error is arcseconds and ``lidar_assessed_placement_corrected`` (the Lidar cells with
 the truth moved by the navigation position error, no fit to anything) scores the same as the
 registered view: it is the detection in the navigation frame, the frame in which the chosen site

@@ -510,8 +510,11 @@ def rk4_step(state: TruthState, thrust_scene_N, dt_s: float, params: DynamicsPar
                                          direction, vehicle, dt_s)
 
     tau = np.array([0.0, 0.5 * dt_s, dt_s])
-    thrust0, target = _throttle_step_N(state, mag, on, vehicle)
-    mags = throttle_response_N(thrust0, target, vehicle.throttle_time_constant_s, tau) if on else np.zeros(3)
+    if on:
+        thrust0, target = _throttle_step_N(state, mag, vehicle)
+        mags = throttle_response_N(thrust0, target, vehicle.throttle_time_constant_s, tau)
+    else:
+        mags = np.zeros(3)
     q_tau = quat_integrate(state.attitude_wxyz, omega, tau)  # (3 stage times, 4)
     thrust_tau = mags[:, None] * quat_rotate(q_tau, vehicle.thrust_axis_body)  # (3 stage times, 3)
 
@@ -539,11 +542,8 @@ def _engine_lit(state: TruthState, command_magnitude_N: float, engine_on: bool |
     return on and state.mass_kg > vehicle.dry_mass_kg  # an empty tank cannot fire
 
 
-def _throttle_step_N(state: TruthState, command_magnitude_N: float, on: bool,
-                     vehicle: VehicleParams) -> tuple[float, float]:
-    """(thrust at the step's start, throttle target) of one step; (0, 0) with the engine off."""
-    if not on:
-        return 0.0, 0.0
+def _throttle_step_N(state: TruthState, command_magnitude_N: float, vehicle: VehicleParams) -> tuple[float, float]:
+    """(thrust at the step's start, throttle target) of one step with the engine lit."""
     return (max(state.thrust_N, vehicle.thrust_min_N),  # relight at minimum throttle
             engine_target_N(command_magnitude_N, True, vehicle))
 
@@ -569,7 +569,7 @@ def mean_thrust_over_step_N(state: TruthState, thrust_scene_N, dt_s: float, vehi
     n = int(n_parts)
     if not on:
         return np.zeros(n)
-    thrust0, target = _throttle_step_N(state, mag, on, vehicle)
+    thrust0, target = _throttle_step_N(state, mag, vehicle)
     tc = vehicle.throttle_time_constant_s
     if tc <= 0.0:
         return np.full(n, target)

@@ -119,7 +119,8 @@ def format_table(stats: dict) -> str:
                      f"{r['velocity_error_at_touchdown_m_per_s']:.3f} m/s, max horizontal in flight "
                      f"{r['max_horizontal_error_in_flight_m']:.1f} m, NEES{r['nees_dof']} in band {nb}")
         for band, b in r["by_altitude_m"].items():
-            z = "  ".join(f"{k[6:]} {' '.join(f'{v:.2f}' for v in b[k])}" for k in b if k.startswith("rms_z_"))
+            z = "  ".join(f"{k.removeprefix('rms_z_')} {' '.join(f'{v:.2f}' for v in b[k])}"
+                         for k in b if k.startswith("rms_z_"))
             nb = f"{100 * b['nees_in_band']:.0f} %" if "nees_in_band" in b else "n/a"
             lines.append(f"    {band:>9} m: NEES in band {nb:>5}; rms error/sigma (x y z): {z}")
     p, v = stats["position_error_at_touchdown_m"], stats["velocity_error_at_touchdown_m_per_s"]

@@ -237,11 +237,13 @@ class LandingSimulation:
                                       max_divert_m=s.hda.max_divert_m)
         self._hda_params = hda.HdaParams(reach=reach, retarget=retarget,
                                          camera_variance_max=s.hda.camera_variance_max,
+                                         camera_variance_max_x_median=s.hda.camera_variance_max_x_median,
                                          thermal_variance_max=s.hda.thermal_variance_max,
                                          hazard_margin_m=s.hda.hazard_margin_m)
         self._lidar_clouds: list[np.ndarray] = []  # recent Lidar clouds in the scene frame (nav pose)
         self._hda_scans: list[np.ndarray] = []    # gimballed HDA scans of the target area (scene frame)
         self._last_maps = None
+        self._camera_sunlit: np.ndarray | None = None  # HDA grid cells the sun reaches (orbital DEM horizon)
 
     # ------------------------------------------------------------------------------
     def event(self, kind: str, **fields) -> None:
@@ -266,7 +268,8 @@ class LandingSimulation:
                              if s.sensors.star_tracker.enabled else None)
         self.nav = NavigationBlock.create(s, truth, self.gravity, self.mounts.T_body_sensor, self.link.models,
                                           subsystem_rng(self.seed, "navigation.init"))
-        self._load_prior_map()
+        prior = self._load_prior_map()
+        self._camera_sunlit = self._hda_camera_sunlit(prior)
         self.controller = Controller(self.controller_params, self.vehicle, self.gravity)
         self.state = LoopState(t_s=ini.t_s, truth=truth, target_m=self.nominal_target_m.copy(),
                                mass_estimate_kg=self.vehicle.wet_mass_kg)
@@ -284,8 +287,8 @@ class LandingSimulation:
         self.event("phase", phase="approach")
         return self.observation()
 
-    def _load_prior_map(self) -> None:
-        """The orbital reconnaissance map of the approach (camera socket), if navigation uses it."""
+    def _load_prior_map(self):
+        """The orbital reconnaissance map of the approach (camera socket), if navigation uses it; or None."""
         nav = self.scene.navigation
         if not nav.map_relative:
             return
@@ -308,6 +311,7 @@ class LandingSimulation:
         self.nav.attach_prior_map(prior)
         self.recorder.event({"t_s": 0.0, "kind": "prior_map", "extent_m": extent, "spacing_m": spacing,
                              "centre_m": centre, "dem_sigma_m": prior.dem_sigma_m})
+        return prior
 
     def gravity_at(self, position_m) -> np.ndarray:
         from .dynamics import gravitational_acceleration_m_per_s2
@@ -442,20 +446,15 @@ class LandingSimulation:
         # Only recent clouds: older ones were placed with an older estimate, and the drift
         # between them reads as roughness.
         clouds = list(self._lidar_clouds[-1:]) + list(self._hda_scans[-1:])
-        obs = {}
+        # Camera and thermal images gimballed onto the target like the Lidar; where a capture
+        # fails, the latest navigation frame (body-fixed, often looking past the map) stands in.
+        obs = self._hda_images(est)
         for name in ("camera", "thermal"):
-            if name in st.latest_frames:
+            if name not in obs and name in st.latest_frames:
                 t_f, frame, est_f = st.latest_frames[name]
-                m = self.link.models[name]
                 if frame.image is not None:
-                    img = np.asarray(frame.image, dtype=np.float32)
-                    if img.ndim == 3:
-                        img = img.mean(axis=2)
-                    obs[name] = hda.ImageObservation(img, m["fx_px"], m["fy_px"], m["cx_px"], m["cy_px"],
-                                                     self.nav.T_scene_sensor(est_f, name))
-        # Centred on the nominal target, not the current one: candidates lie within max_divert_m
-        # of it, and a map that followed each retarget let the choice walk away cycle by cycle.
-        grid = hda.GridSpec.centred(self.nominal_target_m[:2], s.hda.map_cell_m, (s.hda.map_cells, s.hda.map_cells))
+                    obs[name] = self._image_observation(name, frame.image, self.nav.T_scene_sensor(est_f, name))
+        grid = self._hda_grid()
         t0 = time.perf_counter()
         try:
             with _Timer(st, "hda"):
@@ -464,7 +463,8 @@ class LandingSimulation:
                     velocity_m_per_s=est.velocity_m_per_s, current_target_m=st.target_m, point_clouds_scene_m=clouds,
                     camera=obs.get("camera"), thermal=obs.get("thermal"), sun_dir_scene=self.sun_dir_scene,
                     plume_sources_m=self.plumes_m,
-                    exclusion_radius_m=[p.exclusion_radius_m for p in s.plumes] or 25.0, params=self._hda_params)
+                    exclusion_radius_m=[p.exclusion_radius_m for p in s.plumes] or 25.0, params=self._hda_params,
+                    camera_sunlit=self._camera_sunlit)
         except ValueError as exc:
             self.event("hda", pre_loop=pre_loop, error=str(exc))
             return
@@ -472,8 +472,10 @@ class LandingSimulation:
         self._last_maps = maps
         self.event("hda", pre_loop=pre_loop, cycle_time_s=elapsed, reason=decision.reason, changed=decision.changed,
                    safe_site_known=decision.safe_site_known, goodness=decision.goodness, altitude_m=alt,
-                   lidar_points=int(sum(len(c) for c in clouds)))
-        self._record_maps(maps, grid, decision)
+                   lidar_points=int(sum(len(c) for c in clouds)), blocks=len(maps.blocks),
+                   camera_cells_sunlit=maps.info.get("camera_cells_sunlit"),
+                   camera_cells_seen=maps.info.get("camera_cells_seen"))
+        self._record_maps(maps, grid, decision, obs)
         allow_retarget = alt >= s.hda.stop_altitude_m
         if decision.changed and decision.safe_site_known and allow_retarget:
             new = np.asarray(decision.target_m, dtype=float).reshape(-1)
@@ -497,26 +499,19 @@ class LandingSimulation:
         st = self.state
         if not self.scene.sensors.lidar.enabled:
             return
-        mount = self.mounts.T_body_sensor["lidar"]
-        boresight = st.target_m - est.position_m
-        rng = float(np.linalg.norm(boresight))
-        if rng <= 1.0 or rng > self.scene.sensors.lidar.range_max_m:
+        aim = self._gimbal_onto_target(est, "lidar")
+        if aim is None or aim[1] > self.scene.sensors.lidar.range_max_m:
             return
-        z = boresight / rng
-        x = np.cross(z, [0.0, 0.0, 1.0])
-        x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
-        R_scene_sensor = np.column_stack([x, np.cross(z, x), z])
-        R_body_scene = quat_to_matrix(est.attitude_wxyz).T
-        T_scene_est_body = self.nav.T_scene_sensor(est, "lidar") @ invert_transform(mount)
+        T_body_aimed, rng = aim
+        T_scene_est_body = self._T_scene_est_body(est, "lidar")
         clouds = []
         lid = self.scene.sensors.lidar
         offsets_rad = hda_dither_offsets_rad(rng, math.radians(lid.fov_deg), max(lid.width_px, lid.height_px),
                                              self.scene.hda.map_cell_m, self.scene.hda.scan_dither_max)
         for offset_rad in offsets_rad:
             # a sub-beam offset of the gimbal (ALHAT's HDS mosaics its flash-Lidar frames the same way)
-            T_body_gimbal = np.eye(4)
-            T_body_gimbal[:3, :3] = R_body_scene @ R_scene_sensor @ _rotation_about_x_then_y(*offset_rad)
-            T_body_gimbal[:3, 3] = mount[:3, 3]
+            T_body_gimbal = T_body_aimed.copy()
+            T_body_gimbal[:3, :3] = T_body_aimed[:3, :3] @ _rotation_about_x_then_y(*offset_rad)
             T_true = truth_T_scene_sensor(st.truth, T_body_gimbal)
             st.request_id += 1
             try:
@@ -532,7 +527,92 @@ class LandingSimulation:
             self._hda_scans.append(np.concatenate(clouds))
             del self._hda_scans[:-3]
 
-    def _record_maps(self, maps, grid, decision) -> None:
+    def _gimbal_onto_target(self, est, name: str):
+        """``(T_body_gimbal, range_m)``: sensor ``name`` at its mount, boresight turned onto the target.
+
+        Chosen from the navigation estimate (all the lander knows); the optical x axis is kept
+        horizontal. None when the lander is within a metre of the target.
+        """
+        mount = self.mounts.T_body_sensor[name]
+        boresight = self.state.target_m - est.position_m
+        rng = float(np.linalg.norm(boresight))
+        if rng <= 1.0:
+            return None
+        z = boresight / rng
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
+        R_scene_sensor = np.column_stack([x, np.cross(z, x), z])
+        T_body_gimbal = np.eye(4)
+        T_body_gimbal[:3, :3] = quat_to_matrix(est.attitude_wxyz).T @ R_scene_sensor
+        T_body_gimbal[:3, 3] = mount[:3, 3]
+        return T_body_gimbal, rng
+
+    def _T_scene_est_body(self, est, name: str) -> np.ndarray:
+        """The estimated body pose, through sensor ``name``'s own mounting (and its estimated errors)."""
+        return self.nav.T_scene_sensor(est, name) @ invert_transform(self.mounts.T_body_sensor[name])
+
+    def _image_observation(self, name: str, image, T_scene_sensor: np.ndarray) -> hda.ImageObservation:
+        m = self.link.models[name]
+        img = np.asarray(image, dtype=np.float32)
+        if img.ndim == 3:
+            img = img.mean(axis=2)
+        return hda.ImageObservation(img, m["fx_px"], m["fy_px"], m["cx_px"], m["cy_px"], T_scene_sensor)
+
+    def _hda_images(self, est) -> dict:
+        """Camera and thermal frames of the target area, taken at the TRUE pose with the gimbal angles
+        chosen from the estimate, and put on the ground with the estimate (as ``_hda_scan``)."""
+        st = self.state
+        obs = {}
+        for name in ("camera", "thermal"):
+            if not getattr(self.scene.sensors, name).enabled or name not in self.link.models:
+                continue
+            aim = self._gimbal_onto_target(est, name)
+            if aim is None:
+                continue
+            T_body_gimbal = aim[0]
+            st.request_id += 1
+            try:
+                with _Timer(st, f"sensor.{name}_hda"):
+                    frame = self.link.capture(name, st.request_id, st.t_s, truth_T_scene_sensor(st.truth, T_body_gimbal))
+            except RemoteError as exc:
+                self.event("dropout", sensor=f"{name}_hda", reason=f"server error {exc.code}: {exc.message}")
+                continue
+            if frame.image is not None:
+                obs[name] = self._image_observation(name, frame.image, self._T_scene_est_body(est, name) @ T_body_gimbal)
+        return obs
+
+    def _hda_grid(self) -> hda.GridSpec:
+        # Centred on the nominal target, not the current one: candidates lie within max_divert_m
+        # of it, and a map that followed each retarget let the choice walk away cycle by cycle.
+        s = self.scene
+        return hda.GridSpec.centred(self.nominal_target_m[:2], s.hda.map_cell_m, (s.hda.map_cells, s.hda.map_cells))
+
+    def _hda_camera_sunlit(self, prior) -> np.ndarray | None:
+        """Where the sun reaches the HDA map, from the orbital DEM's horizon (None: not known or not needed).
+
+        The camera's shadow-block detector needs direct sun; a camera with its own lamp lights
+        the ground itself, and its detector (sun-cast shadows) finds nothing either way.
+        """
+        cam = self.link.models.get("camera")
+        if cam is None or not self.scene.sensors.camera.enabled:
+            return None
+        if float(cam.get("illuminator_W", 0.0) or 0.0) > 0.0:
+            self.event("hda_illumination", reason="camera has its own illuminator: cells not limited to sunlit ground")
+            return None
+        if prior is None:
+            self.event("hda_illumination", reason="no orbital DEM: every camera cell taken as sunlit for blocks")
+            return None
+        dem_grid = hda.GridSpec(tuple(float(v) for v in prior.origin_m), float(prior.spacing_m),
+                                tuple(np.shape(prior.dem_m)))
+        vis = hda.sun_visibility(self._hda_grid(), np.asarray(prior.dem_m, dtype=float), dem_grid,
+                                 self.sun_dir_scene, dem_sigma_m=float(prior.dem_sigma_m))
+        self.event("hda_illumination", reason=vis.summary(), sunlit_fraction=float(vis.sunlit.mean()),
+                   shadowed_fraction=float(vis.shadowed.mean()),
+                   horizon_median_deg=float(np.degrees(np.nanmedian(vis.horizon_rad))),
+                   sun_elevation_deg=float(np.degrees(vis.sun_elevation_rad)))
+        return vis.sunlit
+
+    def _record_maps(self, maps, grid, decision, obs=None) -> None:
         if self.recorder.out_dir is None:
             return
         arrays = {}
@@ -540,6 +620,12 @@ class LandingSimulation:
             v = getattr(maps, f.name)
             if isinstance(v, np.ndarray) and v.dtype != object:
                 arrays[f.name] = v
+        for name, o in (obs or {}).items():  # the images the HDA used, for re-scoring offline
+            arrays[f"{name}_image"] = np.asarray(o.image, dtype=np.float32)
+            arrays[f"{name}_T_scene_sensor"] = np.asarray(o.T_scene_sensor, dtype=float)
+            arrays[f"{name}_intrinsics_px"] = np.array([o.fx, o.fy, o.cx, o.cy])
+        if self._camera_sunlit is not None:
+            arrays["camera_sunlit"] = self._camera_sunlit
         ny, nx = grid.shape
         try:  # ground truth of the same grid, for scoring the detection (never fed back)
             patch = self.link.truth.hazard_patch([grid.origin_m[0] + nx * grid.cell_m / 2,

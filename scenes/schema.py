@@ -385,8 +385,13 @@ class Hda:
                                   doc="keep-out margin grown around every flagged hazard (a cell's safety is the "
                                       "lowest within this radius)")
     camera_variance_max: float = spec(0.1, lo=0.0, hi=1e6, lo_open=True,
-                                      doc="camera image-roughness scale (median-normalised variance); "
-                                          "calibrate with python -m gnc_client.report.hda_calibrate")
+                                      doc="camera image-roughness scale (median-normalised variance), used when "
+                                          "camera_variance_max_x_median = 0; calibrate with "
+                                          "python -m gnc_client.report.hda_calibrate")
+    camera_variance_max_x_median: float = spec(5.0, lo=0.0, hi=1e6,
+                                               doc="camera image-roughness scale as a multiple of each frame's "
+                                                   "median variance (a constant-false-alarm scale; 0: use "
+                                                   "camera_variance_max)")
     thermal_variance_max: float = spec(4.0, lo=0.0, hi=1e6, lo_open=True,
                                        doc="thermal image-roughness scale, image units^2; see hda_calibrate")
     max_divert_m: float = spec(40.0, lo=0.0, hi=1e5,

@@ -27,8 +27,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .camera import Block, ImageObservation, camera_variance_map, detect_blocks_shadow, intensity_variance, \
-    project_pixels_to_ground, project_points_to_pixels, robust_median
+from .camera import Block, ImageObservation, camera_variance_image, camera_variance_map, detect_blocks_shadow, \
+    image_to_grid, intensity_variance, project_pixels_to_ground, project_points_to_pixels, robust_median
+from .illumination import SunVisibility, sun_visibility, terrain_horizon_rad
 from .fuzzy import RuleSet, default_rules, evaluate, fuse_safety, load_rules
 from .maps import GridSpec, HazardMaps, footprint_fraction, grid_points, hazard_margin_safety, rasterise_disks
 from .plane_fit import PlaneFit, fit_planes_lmeds, fit_planes_ls
@@ -43,7 +44,7 @@ __all__ = [
     "detect_blocks_shadow", "detect_blocks_thermal", "evaluate", "fit_planes_lmeds", "fit_planes_ls",
     "fuse_safety", "gfold_agreement", "grid_points", "intensity_variance", "load_rules",
     "project_pixels_to_ground", "project_points_to_pixels", "reachability_map", "science_map",
-    "select_target",
+    "select_target", "SunVisibility", "sun_visibility", "terrain_horizon_rad",
 ]
 
 
@@ -73,7 +74,11 @@ class HdaParams:
     lmeds_inlier_frac: float = 0.5
     roughness: str = "max_abs"                # LMedS roughness: "max_abs" or "max_positive"
     lidar_min_points_frac: float = 0.5        # a footprint needs this fraction of its cells measured
-    camera_variance_max: float = 0.1          # x_max of the median-normalised intensity variance
+    camera_variance_max: float = 0.1          # x_max of the median-normalised intensity variance (absolute)
+    # x_max as a multiple of the frame's own median variance (RULES.md "Camera image roughness"):
+    # a constant-false-alarm scale that holds under sunlight, terrain shadow and a lamp alike.
+    # 0 uses camera_variance_max instead.
+    camera_variance_max_x_median: float = 5.0
     thermal_variance_max: float = 4.0         # x_max of the thermal variance, image units^2 (K^2)
     sensor_confidence: tuple[float, float, float] = (1.0, 1.0, 1.0)  # lidar, camera, thermal
     science_radius_m: float = 300.0
@@ -95,6 +100,9 @@ class HdaParams:
             v = getattr(self, name)
             if not (np.isfinite(v) and v > 0):
                 raise ValueError(f"HdaParams.{name} must be finite and > 0, got {v!r}")
+        if not (np.isfinite(self.camera_variance_max_x_median) and self.camera_variance_max_x_median >= 0):
+            raise ValueError("HdaParams.camera_variance_max_x_median must be finite and >= 0 (0: absolute scale), "
+                             f"got {self.camera_variance_max_x_median!r}")
         if not (np.isfinite(self.hazard_margin_m) and self.hazard_margin_m >= 0):
             raise ValueError(f"HdaParams.hazard_margin_m must be finite and >= 0, got {self.hazard_margin_m!r}")
 
@@ -114,11 +122,18 @@ def _stack_clouds(point_clouds_scene_m) -> np.ndarray:
     return np.concatenate(parts) if parts else np.zeros((0, 3))
 
 
+def _on_mask(point_m, mask: np.ndarray, grid: GridSpec) -> bool:
+    """Whether a scene point lies on a True cell of ``mask`` (False off the grid)."""
+    row, col, inside = grid.cell_of(np.asarray(point_m, dtype=float)[:2])
+    return bool(inside) and bool(mask[int(row), int(col)])
+
+
 def assess(*, grid: GridSpec, lander: LanderParams, position_m, velocity_m_per_s, current_target_m,
            point_clouds_scene_m=(), camera: ImageObservation | None = None,
            thermal: ImageObservation | None = None, sun_dir_scene=None, plume_sources_m=(),
            exclusion_radius_m=25.0, params: HdaParams = HdaParams(), rules: RuleSet | None = None,
-           rng: np.random.Generator | None = None) -> tuple[HazardMaps, RetargetDecision]:
+           rng: np.random.Generator | None = None,
+           camera_sunlit: np.ndarray | None = None) -> tuple[HazardMaps, RetargetDecision]:
     """One HDA cycle: hazard maps from the sensors, then the retarget decision.
 
     Inputs (scene frame, x east / y north / z up, SI):
@@ -133,6 +148,12 @@ def assess(*, grid: GridSpec, lander: LanderParams, position_m, velocity_m_per_s
       sun_dir_scene: unit vector towards the sun (needed for camera blocks).
       plume_sources_m: (M, 2|3) vent positions; exclusion_radius_m: float or (M,).
       rng: Generator for the LMedS fit (only used with plane_fit="lmeds").
+      camera_sunlit: optional bool map on ``grid``, where direct sunlight reaches
+        the ground (:func:`sun_visibility` on the orbital DEM).  Elsewhere no
+        block casts a shadow and a dark patch is the terrain's: the camera's
+        block density is unknown there (NaN in the maps, and its safety rests on
+        the variance alone, which fill light or a lamp still shade).  None:
+        every cell is taken as sunlit.
     Returns ``(HazardMaps, RetargetDecision)``.  Degenerate inputs (no
     points, all NaN, nothing safe) give maps with invalid masks and a "no safe
     site known" decision that keeps the current target; they never raise.
@@ -180,16 +201,35 @@ def assess(*, grid: GridSpec, lander: LanderParams, position_m, velocity_m_per_s
         mask = rasterise_disks(np.array([b.centre_m[:2] for b in keep]), np.array([0.5 * b.diameter_m for b in keep]), grid)
         return footprint_fraction(mask, grid.cell_m, lander.footprint_radius_m)
 
+    if camera_sunlit is not None:
+        camera_sunlit = np.asarray(camera_sunlit, dtype=bool)
+        if camera_sunlit.shape != shape:
+            raise ValueError(f"assess: camera_sunlit shape {camera_sunlit.shape} does not match the grid {shape}")
     if camera is not None:
-        cam_var, cam_valid = camera_variance_map(camera, grid, lander.footprint_radius_m,
-                                                 elevation_m=elev_for_proj, ground_z_m=ground_z)
+        var_img = camera_variance_image(camera, lander.footprint_radius_m, ground_z)
+        if var_img is None:
+            cam_var, cam_valid = nan, false
+        else:
+            cam_var, cam_valid = image_to_grid(var_img, camera, grid, elevation_m=elev_for_proj, ground_z_m=ground_z)
+        cam_scale = params.camera_variance_max
+        if params.camera_variance_max_x_median > 0 and var_img is not None:
+            ref = robust_median(var_img)
+            cam_scale = params.camera_variance_max_x_median * ref if ref > 0 else cam_scale
+        info["camera_variance_scale"] = float(cam_scale)
         found = ()
         if params.detect_blocks and sun_dir_scene is not None:
             found = detect_blocks_shadow(camera, np.asarray(sun_dir_scene, dtype=float), ground_z_m=ground_z)
+        rock_valid = cam_valid
+        if camera_sunlit is not None:
+            # Cast shadows need direct sun: in terrain shadow no block is seen (and none is ruled out).
+            rock_valid = cam_valid & camera_sunlit
+            info["camera_cells_seen"] = float(cam_valid.sum())
+            info["camera_cells_sunlit"] = float(rock_valid.sum())
+            found = tuple(b for b in found if _on_mask(b.centre_m, camera_sunlit, grid))
         blocks.extend(found)
-        rock_cam = np.where(cam_valid, rock_map(found), np.nan)
-        s_cam = np.where(cam_valid, evaluate(rb["camera"], cam_var / params.camera_variance_max,
-                                             rock_cam / lander.max_rock_area_frac), np.nan)
+        rock_cam = np.where(rock_valid, rock_map(found), np.nan)
+        s_cam = np.where(cam_valid, evaluate(rb["camera"], cam_var / cam_scale,
+                                             np.nan_to_num(rock_cam) / lander.max_rock_area_frac), np.nan)
     else:
         cam_var, cam_valid, rock_cam, s_cam = nan, false, nan, nan
     if thermal is not None:

@@ -228,23 +228,30 @@ def ground_sample_distance_m(obs: ImageObservation, ground_z_m: float) -> float:
     return float(np.linalg.norm(p[1] - p[0]))
 
 
-def camera_variance_map(obs: ImageObservation, grid: GridSpec, footprint_radius_m: float, *,
-                        elevation_m: np.ndarray | None = None, ground_z_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Camera roughness feature on the grid: eq. (25) over a lander-footprint-sized window.
+def camera_variance_image(obs: ImageObservation, footprint_radius_m: float, ground_z_m: float = 0.0) -> np.ndarray | None:
+    """Eq. (25) per pixel over a lander-footprint-sized window (at the image centre's scale).
 
     The image is divided by its median first, so the variance is
-    dimensionless and independent of exposure and sun elevation scaling.
+    dimensionless and independent of exposure.  None for an image with no
+    positive median (nothing exposed).
     """
     img = np.asarray(obs.image, dtype=np.float64)
     fin = np.isfinite(img)
     med = robust_median(img) if fin.any() else 0.0
     if not (med > 0):
-        nan = np.full(grid.shape, np.nan)
-        return nan, np.zeros(grid.shape, dtype=bool)
+        return None
     gsd = ground_sample_distance_m(obs, ground_z_m)
     win = 2 * footprint_radius_m / gsd if np.isfinite(gsd) and gsd > 0 else 5
     win = int(np.clip(round(win), 3, 63))
-    var = intensity_variance(np.where(fin, img / med, 1.0), win)
+    return intensity_variance(np.where(fin, img / med, 1.0), win)
+
+
+def camera_variance_map(obs: ImageObservation, grid: GridSpec, footprint_radius_m: float, *,
+                        elevation_m: np.ndarray | None = None, ground_z_m: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Camera roughness feature on the grid: :func:`camera_variance_image` resampled onto it."""
+    var = camera_variance_image(obs, footprint_radius_m, ground_z_m)
+    if var is None:
+        return np.full(grid.shape, np.nan), np.zeros(grid.shape, dtype=bool)
     return image_to_grid(var, obs, grid, elevation_m=elevation_m, ground_z_m=ground_z_m)
 
 
@@ -261,7 +268,7 @@ def detect_blocks_shadow(obs: ImageObservation, sun_dir_scene: np.ndarray, *,
                          ground_z_m: float = 0.0, elevation_m: np.ndarray | None = None,
                          grid: GridSpec | None = None, shadow_frac: float = 0.35,
                          pair_frac: float = 0.4, min_shadow_px: int = 4,
-                         max_shadow_elev_deg: float = 60.0) -> tuple[Block, ...]:
+                         max_shadow_elev_deg: float = 60.0, max_size_ratio: float = 2.0) -> tuple[Block, ...]:
     """Rocks / ice blocks from cast shadows paired with sunlit faces (after Huertas et al. 2006).
 
     1. Shadow pixels: intensity below ``shadow_frac`` x the image median;
@@ -290,6 +297,11 @@ def detect_blocks_shadow(obs: ImageObservation, sun_dir_scene: np.ndarray, *,
        ``max_shadow_elev_deg`` sun elevation, the width above it (short
        shadows measure badly).
     5. Centre: ``-r sin(phi_b)`` sunward of the sunward shadow edge, mid-width.
+    6. Shape: a block's two size estimates agree; a shadow far wider across
+       the sun than its length implies (a ridge or a wall) or far longer (a
+       trough) is relief, not a block.  Kept when the ratio of the width and
+       shadow-length diameters is within ``1 / max_size_ratio`` ..
+       ``max_size_ratio``.
 
     Returns a tuple of :class:`Block` (empty when the sun is below 2 deg: no
     usable shading).
@@ -381,6 +393,9 @@ def detect_blocks_shadow(obs: ImageObservation, sun_dir_scene: np.ndarray, *,
     # A lit face can be at most 1/sin(e) times as bright as flat ground.
     bright = med * (1.0 + pair_frac * (1.0 / np.sin(e) - 1.0))
     paired = (samp.max(axis=1) > bright) & measured
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = d_width / d_shadow
+    paired &= (ratio <= max_size_ratio) & (ratio >= 1.0 / max_size_ratio)
     centre_s = s_edge - r * np.sin(phi_b)
     blocks = []
     for k in np.nonzero(paired)[0]:  # loop over found blocks (few), not pixels

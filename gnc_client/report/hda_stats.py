@@ -26,6 +26,13 @@ Three more views of the fused map separate what limits it:
   misplacement in the maps above 300 m of the session-6 campaign. The registration takes out
   all of it, whatever its source, and measures the detection alone.
 
+* ``lidar_assessed_as_flown``: the Lidar cells with the truth moved by the navigation error at
+  *touchdown* (the last row of ``trajectory.csv``). The lander flies to a map cell p until its
+  estimate reads p, and then truly stands at p minus that error; so this view asks whether the
+  map, used as it is flown, flags the cells whose true landing point is unsafe. It equals the
+  navigation-frame view when the navigation error changes little between the map and the
+  touchdown, and the as-placed view when the touchdown error is zero.
+
 With a star tracker (``[sensors.star_tracker]``, on in the default scenes since session 9) the
 attitude error is arcseconds and ``lidar_assessed_placement_corrected`` (the Lidar cells with
 the truth moved by the navigation position error, no fit to anything) scores the same as the
@@ -184,7 +191,8 @@ def _nav_error_fn(run_dir: Path):
 def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 1e9)) -> dict:
     rows: dict[str, list[dict]] = {name: [] for name in SENSOR_MAPS}
     views: dict[str, list[dict]] = {"final_cycle": [], "lidar_assessed": [], "placement_corrected": [],
-                                    "lidar_assessed_placement_corrected": [], "lidar_assessed_registered": []}
+                                    "lidar_assessed_placement_corrected": [], "lidar_assessed_as_flown": [],
+                                    "lidar_assessed_registered": []}
     for run in map(Path, run_dirs):
         alts = _altitudes(run)
         nav_error = _nav_error_fn(run)
@@ -203,12 +211,15 @@ def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 
                 if name == "fused" and k == len(paths) - 1:
                     views["final_cycle"].append(sc)
             err = nav_error(float(np.asarray(npz.get("t_s", math.nan)))) if nav_error else None
+            err_td = nav_error(math.inf) if nav_error else None
             reg = registration_shift_cells(npz)
             for view, kw in (("lidar_assessed", {"lidar_assessed": True}),
                              ("placement_corrected", {"nav_error_xy_m": err}),
                              ("lidar_assessed_placement_corrected", {"lidar_assessed": True, "nav_error_xy_m": err}),
+                             ("lidar_assessed_as_flown", {"lidar_assessed": True, "nav_error_xy_m": err_td}),
                              ("lidar_assessed_registered", {"lidar_assessed": True, "truth_shift_cells": reg})):
-                if ("nav_error_xy_m" in kw and err is None) or ("truth_shift_cells" in kw and reg is None):
+                if (("nav_error_xy_m" in kw and kw["nav_error_xy_m"] is None)
+                        or ("truth_shift_cells" in kw and reg is None)):
                     continue
                 sc = cycle_scores(npz, radius_m, **kw)
                 if sc is not None:

@@ -180,3 +180,40 @@ def test_star_tracker_feeds_the_filter_and_its_failure_is_logged_once(server):
     assert err_on < 60 * arcsec < err_off
     outages = [e for e in events_on if e.get("sensor") == "star_tracker"]
     assert len(outages) == 1 and "failed" in outages[0]["reason"] and outages[0]["t_s"] >= 3.0
+
+
+def test_hda_images_look_at_the_target_and_the_camera_keeps_to_sunlit_ground(server):
+    """The HDA's camera and thermal frames are gimballed onto the target (as the Lidar scan), so
+    the camera covers the map; where the orbital DEM puts the map in a wall's shadow the camera
+    looks for no cast-shadow block (test_small's canyon wall stands 16-17 deg high towards the sun)."""
+    results = {}
+    for name, elevation_deg in (("sun_20", None), ("sun_10", 10.0)):
+        link = SensorLink(server)
+        try:
+            sim = LandingSimulation(load_scene(SCENE), link, seed=5)
+            if elevation_deg is not None:   # the client's view of the sun only: the renderer keeps 20 deg
+                az = np.arctan2(sim.sun_dir_scene[1], sim.sun_dir_scene[0])
+                e = np.radians(elevation_deg)
+                sim.sun_dir_scene = np.array([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)])
+            events = []
+            sim.recorder.event = events.append
+            sim.reset()
+            results[name] = (sim._last_maps, [e for e in events if e["kind"] == "hda_illumination"], sim)
+        finally:
+            link.close()
+    lit_maps, lit_events, sim = results["sun_20"]
+    dark_maps, dark_events, _ = results["sun_10"]
+    assert len(lit_events) == 1 and lit_events[0]["sunlit_fraction"] > 0.5, lit_events
+    assert len(dark_events) == 1 and dark_events[0]["sunlit_fraction"] == 0.0, dark_events
+    assert dark_events[0]["horizon_median_deg"] == pytest.approx(16.5, abs=1.5)
+    # The gimballed camera frame covers most of the map from the approach gate (the body-fixed
+    # one looks ahead of the lander, past it).
+    assert lit_maps.camera_valid.mean() > 0.5 and lit_maps.thermal_valid.mean() > 0.5
+    # In the wall's shadow the camera still measures its variance roughness, but it cannot see
+    # cast-shadow blocks: its block density is unknown there.
+    assert dark_maps.camera_valid.mean() > 0.5 and dark_maps.thermal_valid.mean() > 0.5
+    assert dark_maps.info["camera_cells_seen"] > 0 and dark_maps.info["camera_cells_sunlit"] == 0
+    assert np.isnan(dark_maps.rock_density_camera).all()
+    assert not any(b.sensor == "camera" for b in dark_maps.blocks)
+    assert 0 < lit_maps.info["camera_cells_sunlit"] <= lit_maps.info["camera_cells_seen"]
+    assert np.isfinite(lit_maps.rock_density_camera[lit_maps.camera_valid]).mean() > 0.5

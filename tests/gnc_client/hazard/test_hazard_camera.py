@@ -128,3 +128,39 @@ def test_bad_observation_is_rejected():
         ImageObservation(np.zeros((4, 4)), 1.0, 1.0, 1.0, 1.0, np.eye(3))
     with pytest.raises(ValueError, match="2-D"):
         ImageObservation(np.zeros((4, 4, 3)), 1.0, 1.0, 1.0, 1.0, np.eye(4))
+
+
+def test_camera_roughness_scale_follows_the_frame_so_dimmer_shading_flags_the_same_cells():
+    """The default camera scale is a multiple of the frame's median variance (constant false-alarm
+    rate): a rough patch on a mildly textured plain is flagged, and the same cells whether the
+    shading contrast is full (sunlight) or a tenth of it (fill light, lamp). An absolute scale
+    flags it in one case only."""
+    from gnc_client.hazard import HdaParams, LanderParams, assess
+
+    rng = np.random.default_rng(4)
+    cam = nadir_camera(256, 0.1, 100.0)
+    u = np.arange(256)
+    X, Y = np.meshgrid((u - cam.cx) * 0.1, -(u - cam.cy) * 0.1)
+    texture = rng.normal(0.0, 1.0, X.shape)
+    rough = np.hypot(X - 5.0, Y - 4.0) < 3.0
+    grid = GridSpec.centred((0.0, 0.0), 0.5, (48, 48))
+    lander = LanderParams(footprint_radius_m=1.0, tip_over_slope_rad=np.radians(12.0), clearance_m=0.4)
+    xs, ys = grid.cell_centres_m()
+    GX, GY = np.meshgrid(xs, ys)
+    inside, far = np.hypot(GX - 5.0, GY - 4.0) < 1.5, np.hypot(GX - 5.0, GY - 4.0) > 6.0
+    flags = {}
+    for scale_name, params in (("frame", HdaParams()), ("absolute", HdaParams(camera_variance_max_x_median=0.0))):
+        for contrast in (1.0, 0.1):
+            img = 100.0 * (1.0 + contrast * 0.08 * texture * np.where(rough, 6.0, 1.0))
+            obs = ImageObservation(img, cam.fx, cam.fy, cam.cx, cam.cy, cam.T_scene_sensor)
+            maps, _ = assess(grid=grid, lander=lander, position_m=[0.0, 0.0, 100.0], velocity_m_per_s=[0, 0, -2.0],
+                             current_target_m=[0.0, 0.0, 0.0], camera=obs, params=params)
+            flags[scale_name, contrast] = maps.camera_valid & (maps.safety_camera < 0.55)
+            if scale_name == "frame":
+                assert maps.info["camera_variance_scale"] == pytest.approx(
+                    5.0 * np.median(intensity_variance(img / np.median(img), 20)), rel=0.05)
+    for contrast in (1.0, 0.1):
+        f = flags["frame", contrast]
+        assert f[inside].all() and not f[far].any(), contrast
+    np.testing.assert_array_equal(flags["frame", 1.0], flags["frame", 0.1])
+    assert flags["absolute", 1.0][inside].all() and not flags["absolute", 0.1][inside].any()

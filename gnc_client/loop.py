@@ -626,6 +626,8 @@ class LandingSimulation:
             arrays[f"{name}_intrinsics_px"] = np.array([o.fx, o.fy, o.cx, o.cy])
         if self._camera_sunlit is not None:
             arrays["camera_sunlit"] = self._camera_sunlit
+        for key, value in maps.info.items():   # the cycle's scalars (scales, counts), for the report tools
+            arrays[f"info_{key}"] = np.asarray(float(value))
         ny, nx = grid.shape
         try:  # ground truth of the same grid, for scoring the detection (never fed back)
             patch = self.link.truth.hazard_patch([grid.origin_m[0] + nx * grid.cell_m / 2,

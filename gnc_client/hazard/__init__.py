@@ -212,9 +212,11 @@ def assess(*, grid: GridSpec, lander: LanderParams, position_m, velocity_m_per_s
         else:
             cam_var, cam_valid = image_to_grid(var_img, camera, grid, elevation_m=elev_for_proj, ground_z_m=ground_z)
         cam_scale = params.camera_variance_max
-        if params.camera_variance_max_x_median > 0 and var_img is not None:
+        if var_img is not None:
             ref = robust_median(var_img)
-            cam_scale = params.camera_variance_max_x_median * ref if ref > 0 else cam_scale
+            info["camera_variance_frame_median"] = float(ref)
+            if params.camera_variance_max_x_median > 0 and ref > 0:
+                cam_scale = params.camera_variance_max_x_median * ref
         info["camera_variance_scale"] = float(cam_scale)
         found = ()
         if params.detect_blocks and sun_dir_scene is not None:

@@ -1,7 +1,7 @@
 """Calibrate the camera or thermal variance scale of the HDA on recorded runs.
 
     python -m gnc_client.report.hda_calibrate RUN_DIR [RUN_DIR ...] [--sensor camera|thermal]
-                                              [--radius-m 50] [--false-alarm-max 0.2]
+                                              [--radius-m 50] [--false-alarm-max 0.2] [--absolute]
 
 The image-roughness input of the camera and thermal rule bases is the local intensity
 variance divided by ``camera_variance_max`` / ``thermal_variance_max`` (HdaParams). Their
@@ -13,6 +13,11 @@ fuzzy safety from the saved maps (the same rule base as in flight) and scores it
 :mod:`.hda_stats` does (cells the sensor saw within ``radius_m`` of the chosen site). It
 prints the sweep and the scale with the highest detection rate whose false-alarm rate is at
 most ``--false-alarm-max``; set that value in HdaParams (or the scene's [hda] section).
+
+The camera's default scale is relative: ``camera_variance_max_x_median`` times the median
+variance of each frame (a constant-false-alarm scale, RULES.md). For the camera this tool sweeps
+that multiple, with each cycle's frame median from its saved scalars or recomputed from its
+saved frame; ``--absolute`` sweeps ``camera_variance_max`` as before.
 
 The variance says nothing about slope, so on slope-dominated hazards a camera's detection
 stays low whatever the scale; the Lidar covers those (see hda_stats' per-sensor rates).
@@ -51,8 +56,35 @@ def load_cycles(run_dirs, sensor: str) -> list[dict]:
     return out
 
 
-def sweep(cycles: list[dict], sensor: str, scales, radius_m: float = 50.0, max_rock_area_frac: float | None = None):
-    """Detection and false-alarm rate of the sensor's safety for each variance scale."""
+def camera_frame_median(npz: dict, footprint_radius_m: float = 2.0) -> float | None:
+    """The median of the camera frame's variance image that the cycle's relative scale multiplied.
+
+    Read from the cycle's scalars when it saved them; else recomputed from the saved frame
+    (``camera_image`` with its pose and intrinsics), with the ground at the map's median
+    elevation. None when the cycle holds neither.
+    """
+    if "info_camera_variance_frame_median" in npz:
+        return float(npz["info_camera_variance_frame_median"])
+    if not all(k in npz for k in ("camera_image", "camera_T_scene_sensor", "camera_intrinsics_px")):
+        return None
+    from ..hazard.camera import ImageObservation, camera_variance_image, robust_median
+
+    fx, fy, cx, cy = (float(v) for v in npz["camera_intrinsics_px"])
+    obs = ImageObservation(np.asarray(npz["camera_image"], float), fx, fy, cx, cy, npz["camera_T_scene_sensor"])
+    elev = np.asarray(npz.get("elevation_m", np.zeros(1)), float)
+    ground_z = float(np.nanmedian(elev)) if np.isfinite(elev).any() else 0.0
+    var = camera_variance_image(obs, footprint_radius_m, ground_z)
+    return robust_median(var) if var is not None else None
+
+
+def sweep(cycles: list[dict], sensor: str, scales, radius_m: float = 50.0, max_rock_area_frac: float | None = None,
+          relative: bool = False):
+    """Detection and false-alarm rate of the sensor's safety for each variance scale.
+
+    ``relative`` (camera only): each scale multiplies the cycle's frame median variance
+    (:func:`camera_frame_median`, HdaParams.camera_variance_max_x_median); cycles without one
+    are left out.
+    """
     if sensor not in SENSORS:
         raise ValueError(f"hda_calibrate: sensor must be one of {sorted(SENSORS)}, got {sensor!r}")
     var_key, valid_key, rock_key, rb_name, _ = SENSORS[sensor]
@@ -60,15 +92,21 @@ def sweep(cycles: list[dict], sensor: str, scales, radius_m: float = 50.0, max_r
     if max_rock_area_frac is None:   # the in-flight default of the rock-density scale
         max_rock_area_frac = next(f.default for f in dataclasses.fields(LanderParams) if f.name == "max_rock_area_frac")
     rock_frac = float(max_rock_area_frac)
+    if relative and sensor != "camera":
+        raise ValueError("hda_calibrate: the relative (frame-median) scale is the camera's only")
+    refs = [camera_frame_median(npz) if relative else 1.0 for npz in cycles]
     rows = []
     for scale in scales:
         if not scale > 0:
             raise ValueError(f"hda_calibrate: scales must be > 0, got {scale!r}")
         tp = fn = fp = tn = 0
-        for npz in cycles:
+        for npz, ref in zip(cycles, refs):
+            if ref is None or not ref > 0:
+                continue
             valid = np.asarray(npz[valid_key], bool)
             rock = np.nan_to_num(np.asarray(npz.get(rock_key, np.zeros(valid.shape)), float))
-            safety = np.where(valid, evaluate(rb, np.asarray(npz[var_key], float) / scale, rock / rock_frac), np.nan)
+            safety = np.where(valid, evaluate(rb, np.asarray(npz[var_key], float) / (scale * ref), rock / rock_frac),
+                              np.nan)
             sc = cycle_scores({**npz, "safety_" + sensor: safety}, radius_m, sensor=sensor)
             if sc is None:
                 continue
@@ -93,6 +131,9 @@ def main(argv=None) -> int:
     ap.add_argument("--sensor", choices=sorted(SENSORS), default="camera")
     ap.add_argument("--radius-m", type=float, default=50.0)
     ap.add_argument("--false-alarm-max", type=float, default=0.2)
+    ap.add_argument("--absolute", action="store_true",
+                    help="camera: sweep the absolute camera_variance_max instead of the multiple of each "
+                         "frame's median variance (camera_variance_max_x_median, the default scale)")
     a = ap.parse_args(argv)
     if not runs_have_hazard_dirs("hda_calibrate", a.runs):
         return 2
@@ -104,10 +145,14 @@ def main(argv=None) -> int:
     if not cycles:
         print(f"hda_calibrate: error: no saved cycle holds {a.sensor} maps", file=sys.stderr)
         return 2
-    field = SENSORS[a.sensor][4]
+    relative = a.sensor == "camera" and not a.absolute
+    field = "camera_variance_max_x_median" if relative else SENSORS[a.sensor][4]
     current = getattr(HdaParams(), field)
-    scales = sorted({*np.geomspace(current / 1000.0, current * 10.0, 25).tolist(), current})
-    rows = sweep(cycles, a.sensor, scales, a.radius_m)
+    if relative:
+        scales = sorted({*np.geomspace(current / 10.0, current * 10.0, 21).tolist(), current})
+    else:
+        scales = sorted({*np.geomspace(current / 1000.0, current * 10.0, 25).tolist(), current})
+    rows = sweep(cycles, a.sensor, scales, a.radius_m, relative=relative)
     best = best_scale(rows, a.false_alarm_max)
     print(json.dumps({"sensor": a.sensor, "field": field, "current": current, "cycles": len(cycles),
                       "best": best, "sweep": rows}, indent=2))

@@ -35,3 +35,28 @@ def test_sweep_finds_the_scale_that_separates_rough_from_smooth(tmp_path, capsys
     assert main([str(run)]) == 0 and '"best"' in capsys.readouterr().out
     assert main([str(run), "--sensor", "thermal"]) == 2
     assert main([str(tmp_path / "none")]) == 2
+
+
+def test_relative_sweep_multiplies_each_frames_median(tmp_path, capsys):
+    """The camera's default scale is a multiple of the frame's median variance: the same multiple
+    separates rough from smooth in two frames whose overall contrast differs tenfold."""
+    rng = np.random.default_rng(1)
+    run = tmp_path / "run"
+    (run / "hazard").mkdir(parents=True)
+    for k, gain in enumerate((1.0, 0.1)):
+        path = run / "hazard" / f"hda_{k:03d}.npz"
+        cycle(path, rng)
+        with np.load(path) as f:
+            npz = dict(f)
+        npz["camera_variance"] = npz["camera_variance"] * gain
+        npz["info_camera_variance_frame_median"] = np.asarray(0.002 * gain)
+        np.savez(path, **npz)
+    cycles = load_cycles([run], "camera")
+    (row,) = sweep(cycles, "camera", [5.0], relative=True)
+    assert row["detection_rate"] == 1.0 and row["false_alarm_rate"] == 0.0
+    (absolute,) = sweep(cycles, "camera", [0.01])
+    assert absolute["detection_rate"] == 0.5   # the dim frame's rough cells fall under an absolute scale
+    assert main([str(run)]) == 0
+    out = capsys.readouterr().out
+    assert '"field": "camera_variance_max_x_median"' in out
+    assert main([str(run), "--absolute"]) == 0 and '"field": "camera_variance_max"' in capsys.readouterr().out

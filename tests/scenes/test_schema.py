@@ -123,6 +123,7 @@ def test_every_key_carries_a_unit_or_is_dimensionless():
         "mode", "subrays", "return_mode", "dropout_probability", "intervals", "discretization", "detector",
         "max_landmarks", "use_camera", "use_thermal", "use_lidar", "lidar_landmarks", "map_relative", "map_cells",
         "retarget_margin", "fissure_contrast", "solar_heating", "scan_dither_max", "camera_variance_max",
+        "camera_variance_max_x_median",
         "thermal_variance_max", "plan_thrust_max_fraction", "fill_light_fraction", "mount", "shadow_map_px",
     }
     for line in describe_keys():

@@ -57,6 +57,8 @@ from .star_tracker import StarTracker, StarTrackerParams
 from .recorder import RunRecorder
 
 CAPTURE_SENSORS = ("camera", "thermal", "lidar")
+# Imagers whose HDA frame is gimballed onto the target (the Lidar always is, _hda_scan).
+HDA_GIMBALLED_IMAGERS = ("camera",)
 
 
 class LoopError(RuntimeError):
@@ -446,8 +448,10 @@ class LandingSimulation:
         # Only recent clouds: older ones were placed with an older estimate, and the drift
         # between them reads as roughness.
         clouds = list(self._lidar_clouds[-1:]) + list(self._hda_scans[-1:])
-        # Camera and thermal images gimballed onto the target like the Lidar; where a capture
-        # fails, the latest navigation frame (body-fixed, often looking past the map) stands in.
+        # The camera frame gimballed onto the target like the Lidar; the thermal camera's latest
+        # navigation frame (RULES.md "Camera image roughness": gimballed, its warm and cold
+        # "blocks" at altitude were texture and added 3 points of false alarms for none of
+        # detection). Where the camera capture fails its navigation frame stands in.
         obs = self._hda_images(est)
         for name in ("camera", "thermal"):
             if name not in obs and name in st.latest_frames:
@@ -558,12 +562,12 @@ class LandingSimulation:
             img = img.mean(axis=2)
         return hda.ImageObservation(img, m["fx_px"], m["fy_px"], m["cx_px"], m["cy_px"], T_scene_sensor)
 
-    def _hda_images(self, est) -> dict:
-        """Camera and thermal frames of the target area, taken at the TRUE pose with the gimbal angles
-        chosen from the estimate, and put on the ground with the estimate (as ``_hda_scan``)."""
+    def _hda_images(self, est, sensors=HDA_GIMBALLED_IMAGERS) -> dict:
+        """Frames of the target area, taken at the TRUE pose with the gimbal angles chosen from the
+        estimate, and put on the ground with the estimate (as ``_hda_scan``)."""
         st = self.state
         obs = {}
-        for name in ("camera", "thermal"):
+        for name in sensors:
             if not getattr(self.scene.sensors, name).enabled or name not in self.link.models:
                 continue
             aim = self._gimbal_onto_target(est, name)

@@ -388,7 +388,7 @@ class Hda:
                                       doc="camera image-roughness scale (median-normalised variance), used when "
                                           "camera_variance_max_x_median = 0; calibrate with "
                                           "python -m gnc_client.report.hda_calibrate")
-    camera_variance_max_x_median: float = spec(5.0, lo=0.0, hi=1e6,
+    camera_variance_max_x_median: float = spec(6.0, lo=0.0, hi=1e6,
                                                doc="camera image-roughness scale as a multiple of each frame's "
                                                    "median variance (a constant-false-alarm scale; 0: use "
                                                    "camera_variance_max)")

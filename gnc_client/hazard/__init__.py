@@ -78,7 +78,7 @@ class HdaParams:
     # x_max as a multiple of the frame's own median variance (RULES.md "Camera image roughness"):
     # a constant-false-alarm scale that holds under sunlight, terrain shadow and a lamp alike.
     # 0 uses camera_variance_max instead.
-    camera_variance_max_x_median: float = 5.0
+    camera_variance_max_x_median: float = 6.0
     thermal_variance_max: float = 4.0         # x_max of the thermal variance, image units^2 (K^2)
     sensor_confidence: tuple[float, float, float] = (1.0, 1.0, 1.0)  # lidar, camera, thermal
     science_radius_m: float = 300.0

@@ -183,8 +183,8 @@ def test_star_tracker_feeds_the_filter_and_its_failure_is_logged_once(server):
 
 
 def test_hda_images_look_at_the_target_and_the_camera_keeps_to_sunlit_ground(server):
-    """The HDA's camera and thermal frames are gimballed onto the target (as the Lidar scan), so
-    the camera covers the map; where the orbital DEM puts the map in a wall's shadow the camera
+    """The HDA's camera frame is gimballed onto the target (as the Lidar scan), so it covers the
+    map; where the orbital DEM puts the map in a wall's shadow the camera
     looks for no cast-shadow block (test_small's canyon wall stands 16-17 deg high towards the sun)."""
     results = {}
     for name, elevation_deg in (("sun_20", None), ("sun_10", 10.0)):
@@ -208,10 +208,10 @@ def test_hda_images_look_at_the_target_and_the_camera_keeps_to_sunlit_ground(ser
     assert dark_events[0]["horizon_median_deg"] == pytest.approx(16.5, abs=1.5)
     # The gimballed camera frame covers most of the map from the approach gate (the body-fixed
     # one looks ahead of the lander, past it).
-    assert lit_maps.camera_valid.mean() > 0.5 and lit_maps.thermal_valid.mean() > 0.5
+    assert lit_maps.camera_valid.mean() > 0.5
     # In the wall's shadow the camera still measures its variance roughness, but it cannot see
     # cast-shadow blocks: its block density is unknown there.
-    assert dark_maps.camera_valid.mean() > 0.5 and dark_maps.thermal_valid.mean() > 0.5
+    assert dark_maps.camera_valid.mean() > 0.5
     assert dark_maps.info["camera_cells_seen"] > 0 and dark_maps.info["camera_cells_sunlit"] == 0
     assert np.isnan(dark_maps.rock_density_camera).all()
     assert not any(b.sensor == "camera" for b in dark_maps.blocks)

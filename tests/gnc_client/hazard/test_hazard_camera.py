@@ -158,7 +158,8 @@ def test_camera_roughness_scale_follows_the_frame_so_dimmer_shading_flags_the_sa
             flags[scale_name, contrast] = maps.camera_valid & (maps.safety_camera < 0.55)
             if scale_name == "frame":
                 assert maps.info["camera_variance_scale"] == pytest.approx(
-                    5.0 * np.median(intensity_variance(img / np.median(img), 20)), rel=0.05)
+                    params.camera_variance_max_x_median * np.median(intensity_variance(img / np.median(img), 20)),
+                    rel=0.05)
     for contrast in (1.0, 0.1):
         f = flags["frame", contrast]
         assert f[inside].all() and not f[far].any(), contrast

@@ -2,6 +2,7 @@
 
     python -m gnc_client.report.hda_calibrate RUN_DIR [RUN_DIR ...] [--sensor camera|thermal]
                                               [--radius-m 50] [--false-alarm-max 0.2] [--absolute]
+                                              [--fused nav|as-placed] [--margin-m 1.25] [--without thermal]
 
 The image-roughness input of the camera and thermal rule bases is the local intensity
 variance divided by ``camera_variance_max`` / ``thermal_variance_max`` (HdaParams). Their
@@ -19,6 +20,11 @@ variance of each frame (a constant-false-alarm scale, RULES.md). For the camera 
 that multiple, with each cycle's frame median from its saved scalars or recomputed from its
 saved frame; ``--absolute`` sweeps ``camera_variance_max`` as before.
 
+``--fused`` scores what matters in flight: the fused map the cycle would have had (the other
+sensors' stored maps and this sensor's re-evaluated one, fused by the fuzzy AND, the keep-out
+margin grown, the Lidar-assessed cells as in hda_stats), so that the scale is chosen by the
+false alarms it adds to the decision map and the unsafe cells it adds to the Lidar's.
+
 The variance says nothing about slope, so on slope-dominated hazards a camera's detection
 stays low whatever the scale; the Lidar covers those (see hda_stats' per-sensor rates).
 """
@@ -27,14 +33,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
 from ..hazard import HdaParams, LanderParams
-from ..hazard.fuzzy import default_rules, evaluate
-from .hda_stats import cycle_scores, runs_have_hazard_dirs
+from ..hazard.fuzzy import default_rules, evaluate, fuse_safety
+from ..hazard.maps import hazard_margin_safety
+from .hda_stats import _nav_error_fn, cycle_scores, runs_have_hazard_dirs
 
 #: sensor -> (variance map, valid mask, rock density map, rule base, HdaParams field)
 SENSORS = {
@@ -52,8 +60,34 @@ def load_cycles(run_dirs, sensor: str) -> list[dict]:
             with np.load(path) as f:
                 npz = {k: f[k] for k in f.files}
             if var_key in npz and valid_key in npz and "truth_hazard" in npz and npz[valid_key].any():
+                npz["_run_dir"] = str(run)
                 out.append(npz)
     return out
+
+
+def fused_cycle_scores(npz: dict, sensor: str, safety: np.ndarray, radius_m: float, margin_m: float,
+                       nav_error_xy_m=None, without=()) -> dict | None:
+    """Score the fused map the cycle would have had with this sensor safety: the other sensors'
+    stored maps (less those named in ``without``), the fuzzy AND of :func:`fuse_safety`, the
+    keep-out margin, and the Lidar-assessed cells (placed as ``nav_error_xy_m`` says, as
+    :func:`cycle_scores`)."""
+    maps, valids = [], []
+    for name in ("lidar", "camera", "thermal"):
+        if name in without and name != sensor:
+            continue
+        key, valid_key = f"safety_{name}", f"{name}_valid"
+        s = safety if name == sensor else npz.get(key)
+        v = npz.get(valid_key)
+        if s is None or v is None:
+            continue
+        maps.append(np.asarray(s, float))
+        valids.append(np.asarray(v, bool))
+    if not maps or "lidar_valid" not in npz:
+        return None
+    fused, valid = fuse_safety(maps, valids)
+    fused = hazard_margin_safety(fused, valid, margin_m / float(npz["cell_m"]))
+    return cycle_scores({**npz, "safety": fused, "safety_valid": valid}, radius_m, lidar_assessed=True,
+                        nav_error_xy_m=nav_error_xy_m)
 
 
 def camera_frame_median(npz: dict, footprint_radius_m: float = 2.0) -> float | None:
@@ -78,13 +112,29 @@ def camera_frame_median(npz: dict, footprint_radius_m: float = 2.0) -> float | N
 
 
 def sweep(cycles: list[dict], sensor: str, scales, radius_m: float = 50.0, max_rock_area_frac: float | None = None,
-          relative: bool = False):
+          relative: bool = False, fused: str | None = None, margin_m: float | None = None, without=()):
     """Detection and false-alarm rate of the sensor's safety for each variance scale.
 
     ``relative`` (camera only): each scale multiplies the cycle's frame median variance
     (:func:`camera_frame_median`, HdaParams.camera_variance_max_x_median); cycles without one
-    are left out.
+    are left out. ``fused`` ("nav" or "as-placed"): score the fused map instead
+    (:func:`fused_cycle_scores`, margin ``margin_m``, default HdaParams'), with the truth moved
+    by the navigation error at the cycle's time (``nav``, from the run's trajectory.csv) or not;
+    ``without`` names other sensors to leave out of that fusion.
     """
+    if fused not in (None, "nav", "as-placed"):
+        raise ValueError(f"hda_calibrate: fused must be None, 'nav' or 'as-placed', got {fused!r}")
+    if margin_m is None:
+        margin_m = HdaParams().hazard_margin_m
+    nav_errors = [None] * len(cycles)
+    if fused == "nav":
+        fns = {}
+        for i, npz in enumerate(cycles):
+            run = npz.get("_run_dir")
+            if run is not None and run not in fns:
+                fns[run] = _nav_error_fn(Path(run))
+            fn = fns.get(run)
+            nav_errors[i] = fn(float(np.asarray(npz.get("t_s", np.nan)))) if fn else None
     if sensor not in SENSORS:
         raise ValueError(f"hda_calibrate: sensor must be one of {sorted(SENSORS)}, got {sensor!r}")
     var_key, valid_key, rock_key, rb_name, _ = SENSORS[sensor]
@@ -100,14 +150,17 @@ def sweep(cycles: list[dict], sensor: str, scales, radius_m: float = 50.0, max_r
         if not scale > 0:
             raise ValueError(f"hda_calibrate: scales must be > 0, got {scale!r}")
         tp = fn = fp = tn = 0
-        for npz, ref in zip(cycles, refs):
-            if ref is None or not ref > 0:
+        for npz, ref, err in zip(cycles, refs, nav_errors):
+            if ref is None or not ref > 0 or (fused == "nav" and err is None):
                 continue
             valid = np.asarray(npz[valid_key], bool)
             rock = np.nan_to_num(np.asarray(npz.get(rock_key, np.zeros(valid.shape)), float))
             safety = np.where(valid, evaluate(rb, np.asarray(npz[var_key], float) / (scale * ref), rock / rock_frac),
                               np.nan)
-            sc = cycle_scores({**npz, "safety_" + sensor: safety}, radius_m, sensor=sensor)
+            if fused:
+                sc = fused_cycle_scores(npz, sensor, safety, radius_m, margin_m, nav_error_xy_m=err, without=without)
+            else:
+                sc = cycle_scores({**npz, "safety_" + sensor: safety}, radius_m, sensor=sensor)
             if sc is None:
                 continue
             tp, fn, fp, tn = tp + sc["tp"], fn + sc["fn"], fp + sc["fp"], tn + sc["tn"]
@@ -131,6 +184,13 @@ def main(argv=None) -> int:
     ap.add_argument("--sensor", choices=sorted(SENSORS), default="camera")
     ap.add_argument("--radius-m", type=float, default=50.0)
     ap.add_argument("--false-alarm-max", type=float, default=0.2)
+    ap.add_argument("--fused", choices=("nav", "as-placed"),
+                    help="score the fused map (the other sensors' stored maps, the keep-out margin, the "
+                         "Lidar-assessed cells) with the truth in the navigation frame or as placed, instead of "
+                         "the sensor's own map: every false alarm of one sensor is one of the fused map")
+    ap.add_argument("--margin-m", type=float, default=None, help="keep-out margin for --fused (default HdaParams')")
+    ap.add_argument("--without", choices=("camera", "thermal"), action="append", default=[],
+                    help="--fused: leave this other sensor's map out of the fusion (repeatable)")
     ap.add_argument("--absolute", action="store_true",
                     help="camera: sweep the absolute camera_variance_max instead of the multiple of each "
                          "frame's median variance (camera_variance_max_x_median, the default scale)")
@@ -152,10 +212,14 @@ def main(argv=None) -> int:
         scales = sorted({*np.geomspace(current / 10.0, current * 10.0, 21).tolist(), current})
     else:
         scales = sorted({*np.geomspace(current / 1000.0, current * 10.0, 25).tolist(), current})
-    rows = sweep(cycles, a.sensor, scales, a.radius_m, relative=relative)
+    if a.margin_m is not None and not (a.margin_m >= 0 and math.isfinite(a.margin_m)):
+        print(f"hda_calibrate: error: --margin-m must be finite and >= 0, got {a.margin_m}", file=sys.stderr)
+        return 2
+    rows = sweep(cycles, a.sensor, scales, a.radius_m, relative=relative, fused=a.fused, margin_m=a.margin_m,
+                 without=tuple(a.without))
     best = best_scale(rows, a.false_alarm_max)
     print(json.dumps({"sensor": a.sensor, "field": field, "current": current, "cycles": len(cycles),
-                      "best": best, "sweep": rows}, indent=2))
+                      "scored": "fused, " + a.fused if a.fused else "own map", "best": best, "sweep": rows}, indent=2))
     return 0
 
 

@@ -60,3 +60,42 @@ def test_relative_sweep_multiplies_each_frames_median(tmp_path, capsys):
     out = capsys.readouterr().out
     assert '"field": "camera_variance_max_x_median"' in out
     assert main([str(run), "--absolute"]) == 0 and '"field": "camera_variance_max"' in capsys.readouterr().out
+
+
+def test_fused_sweep_scores_the_decision_map(tmp_path):
+    """--fused: the camera's flags join the Lidar's in the fused map. Lidar flags the left quarter;
+    two more unsafe columns show only as camera roughness. The right scale adds them (and no false
+    alarm), a tiny one flags everything, a huge one adds nothing."""
+    run = tmp_path / "run"
+    (run / "hazard").mkdir(parents=True)
+    truth = np.zeros((20, 20), np.uint8)
+    truth[:, :5] = 1
+    truth[:, 15:17] = 1
+    var = np.where(truth[:, :] & (np.arange(20) >= 15)[None, :], 0.02, 0.001)
+    np.savez(run / "hazard" / "hda_000.npz", camera_variance=var, camera_valid=np.ones((20, 20), bool),
+             rock_density_camera=np.zeros((20, 20)), truth_hazard=truth, cell_m=np.asarray(1.0),
+             origin_m=np.array([0.0, 0.0]), chosen_target_m=np.array([10.0, 10.0, 0.0]), t_s=np.asarray(1.0),
+             safety_lidar=np.where(np.arange(20)[None, :] < 5, 0.1, 0.95) * np.ones((20, 20)),
+             lidar_valid=np.ones((20, 20), bool))
+    cycles = load_cycles([run], "camera")
+    tiny, right, huge = sweep(cycles, "camera", [1e-4, 0.01, 100.0], fused="as-placed", margin_m=0.0)
+    assert right["detection_rate"] == 1.0 and right["false_alarm_rate"] == 0.0
+    assert tiny["false_alarm_rate"] == 1.0
+    assert huge["detection_rate"] == 5 / 7 and huge["false_alarm_rate"] == 0.0
+    # A 1 m margin grows every flag by a cell either side: false alarms appear next to both regions.
+    (grown,) = sweep(cycles, "camera", [0.01], fused="as-placed", margin_m=1.0)
+    assert grown["detection_rate"] == 1.0 and grown["false_alarm_rate"] == 3 / 13
+    # The navigation-frame placement needs the run's trajectory: without it no cycle is scored.
+    (nav,) = sweep(cycles, "camera", [0.01], fused="nav")
+    assert nav["detection_rate"] is None
+    # A thermal map that flags the right half: left out, it no longer adds its false alarms.
+    path = run / "hazard" / "hda_000.npz"
+    with np.load(path) as f:
+        npz = dict(f)
+    npz["safety_thermal"] = np.where(np.arange(20)[None, :] >= 10, 0.1, 0.95) * np.ones((20, 20))
+    npz["thermal_valid"] = np.ones((20, 20), bool)
+    np.savez(path, **npz)
+    cycles = load_cycles([run], "camera")
+    (with_th,) = sweep(cycles, "camera", [0.01], fused="as-placed", margin_m=0.0)
+    (without_th,) = sweep(cycles, "camera", [0.01], fused="as-placed", margin_m=0.0, without=("thermal",))
+    assert with_th["false_alarm_rate"] == 8 / 13 and without_th["false_alarm_rate"] == 0.0

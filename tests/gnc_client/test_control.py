@@ -327,6 +327,31 @@ def test_terminal_descent_fraction_hovers_a_sliding_lander():
     assert terminal_descent_fraction([0.0, 0.0, 0.0], p, [30.0, -20.0, 0.0]) == 0.0
 
 
+def test_terminal_horizontal_hold_ignores_the_plans_height():
+    # Campaign seed 992313089: a late re-plan left a 477 s plan whose height was far from the
+    # lander's; in the terminal phase that height error took the 3-D speed cap of the cascade,
+    # and the lander hovered 9 m off the target creeping at 0.02 m/s until the time limit.
+    params = ControllerParams()
+    gravity = GravityModel.flat(G_ENC)
+    mass_kg = 900.0
+    position_m = np.array([10.0, 0.0, 12.0])          # below the 15 m gate, 10 m east of the target
+    velocity_m_per_s = np.zeros(3)
+    commands = []
+    for plan_height_m in (12.0, 312.0, -200.0):
+        ref = ReferenceTrajectory.from_accelerations([0.0, 10.0], [10.0, 0.0, plan_height_m], np.zeros(3),
+                                                     np.zeros((1, 3)), mass_kg)
+        cmd = control_command(5.0, position_m, velocity_m_per_s, mass_kg, ref, params, VEHICLE, gravity,
+                              target_m=np.zeros(3), terminal=True)
+        assert cmd.phase == "terminal"
+        commands.append(cmd.thrust_scene_N)
+    for thrust_N in commands[1:]:
+        np.testing.assert_allclose(thrust_N, commands[0], rtol=0.0, atol=1e-9)
+    # 10 m off and at rest it hovers and diverts with the full divert authority, towards the target
+    a_h = commands[0][:2] / mass_kg
+    assert a_h[0] == pytest.approx(-params.terminal_divert_accel_max_m_per_s2, rel=1e-6)
+    assert a_h[1] == pytest.approx(0.0, abs=1e-12)
+
+
 def test_terminal_divert_limits_grow_only_while_hovering():
     p = ControllerParams()
     near = terminal_divert_limits(1.0, p, [30.0, 0.0, 0.0])

@@ -42,7 +42,7 @@ import numpy as np
 from ..hazard import HdaParams, LanderParams
 from ..hazard.fuzzy import default_rules, evaluate, fuse_safety
 from ..hazard.maps import hazard_margin_safety
-from .hda_stats import _nav_error_fn, cycle_scores, runs_have_hazard_dirs
+from .hda_stats import nav_error_fn, cycle_scores, runs_have_hazard_dirs
 
 #: sensor -> (variance map, valid mask, rock density map, rule base, HdaParams field)
 SENSORS = {
@@ -122,6 +122,8 @@ def sweep(cycles: list[dict], sensor: str, scales, radius_m: float = 50.0, max_r
     by the navigation error at the cycle's time (``nav``, from the run's trajectory.csv) or not;
     ``without`` names other sensors to leave out of that fusion.
     """
+    if sensor not in SENSORS:
+        raise ValueError(f"hda_calibrate: sensor must be one of {sorted(SENSORS)}, got {sensor!r}")
     if fused not in (None, "nav", "as-placed"):
         raise ValueError(f"hda_calibrate: fused must be None, 'nav' or 'as-placed', got {fused!r}")
     if margin_m is None:
@@ -132,11 +134,9 @@ def sweep(cycles: list[dict], sensor: str, scales, radius_m: float = 50.0, max_r
         for i, npz in enumerate(cycles):
             run = npz.get("_run_dir")
             if run is not None and run not in fns:
-                fns[run] = _nav_error_fn(Path(run))
+                fns[run] = nav_error_fn(Path(run))
             fn = fns.get(run)
             nav_errors[i] = fn(float(np.asarray(npz.get("t_s", np.nan)))) if fn else None
-    if sensor not in SENSORS:
-        raise ValueError(f"hda_calibrate: sensor must be one of {sorted(SENSORS)}, got {sensor!r}")
     var_key, valid_key, rock_key, rb_name, _ = SENSORS[sensor]
     rb = default_rules().rulebases[rb_name]
     if max_rock_area_frac is None:   # the in-flight default of the rock-density scale

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from ..hazard.maps import hazard_margin_safety
-from .hda_stats import _altitudes, _nav_error_fn, cycle_scores, registration_shift_cells, runs_have_hazard_dirs
+from .hda_stats import _altitudes, nav_error_fn, cycle_scores, registration_shift_cells, runs_have_hazard_dirs
 
 DETECTION_MIN = 0.99
 PLACEMENTS = ("registered", "nav", "as-placed")
@@ -65,7 +65,7 @@ def margin_sweep(run_dirs, margins_m, radius_m: float = 50.0, bands_m=(0.0, 300.
     cycles = {n: 0 for n in names}
     for run in map(Path, run_dirs):
         alts = _altitudes(run)
-        nav_error = _nav_error_fn(run) if placement == "nav" else None
+        nav_error = nav_error_fn(run) if placement == "nav" else None
         for k, path in enumerate(sorted((run / "hazard").glob("hda_*.npz"))):
             with np.load(path) as f:
                 npz = {key: f[key] for key in f.files}

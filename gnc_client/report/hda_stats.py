@@ -169,7 +169,7 @@ def _altitudes(run_dir: Path) -> list[float]:
     return out
 
 
-def _nav_error_fn(run_dir: Path):
+def nav_error_fn(run_dir: Path):
     """t_s -> horizontal navigation error (estimate - truth) from trajectory.csv, or None."""
     path = run_dir / "trajectory.csv"
     if not path.exists():
@@ -195,7 +195,7 @@ def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 
                                     "lidar_assessed_registered": []}
     for run in map(Path, run_dirs):
         alts = _altitudes(run)
-        nav_error = _nav_error_fn(run)
+        nav_error = nav_error_fn(run)
         paths = sorted((run / "hazard").glob("hda_*.npz"))
         for k, path in enumerate(paths):
             with np.load(path) as f:

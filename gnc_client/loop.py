@@ -270,6 +270,7 @@ class LandingSimulation:
                              if s.sensors.star_tracker.enabled else None)
         self.nav = NavigationBlock.create(s, truth, self.gravity, self.mounts.T_body_sensor, self.link.models,
                                           subsystem_rng(self.seed, "navigation.init"))
+        self.nav.navigator.dem_rng = subsystem_rng(self.seed, "navigation.dem_fix")
         prior = self._load_prior_map()
         self._camera_sunlit = self._hda_camera_sunlit(prior)
         self.controller = Controller(self.controller_params, self.vehicle, self.gravity)

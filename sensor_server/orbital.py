@@ -64,10 +64,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.ndimage import convolve1d
 
 from protocol.errors import BAD_FIELD, POSE_INVALID, RequestError
 from protocol.messages import PRIOR_MAP_MAX_CELLS
+from scenes import dem_error
 from scenes.frames import sun_direction_scene
 from scenes.seeding import subsystem_rng
 
@@ -370,19 +370,8 @@ def shadow_mask(terrain, x_m, y_m, sun_az_deg: float, sun_el_deg: float, step_m:
 # ---------------------------------------------------------------- DEM error
 def correlated_error(rng: np.random.Generator, shape: tuple[int, int], sigma: float,
                      kernel_cells: float = DEM_ERROR_KERNEL_CELLS) -> np.ndarray:
-    """Stationary Gaussian field of standard deviation sigma, covariance sigma^2 exp(-r^2 / (4 rho^2)).
-
-    White noise convolved (separably) with a Gaussian kernel of rho = kernel_cells,
-    divided by the kernel's L2 norm. Drawn on a grid padded by the kernel radius
-    and cropped, so the cyclic convolution never wraps into the result.
-    """
-    r = int(math.ceil(4.0 * kernel_cells))
-    x = np.arange(-r, r + 1, dtype=np.float64)
-    g = np.exp(-0.5 * (x / kernel_cells) ** 2)
-    g /= math.sqrt(float(np.sum(g * g)))          # 1-D unit L2 norm: the 2-D outer product has it too
-    white = rng.standard_normal((shape[0] + 2 * r, shape[1] + 2 * r))
-    f = convolve1d(convolve1d(white, g, axis=0, mode="wrap"), g, axis=1, mode="wrap")
-    return sigma * f[r:r + shape[0], r:r + shape[1]]
+    """The DEM's height error (:func:`scenes.dem_error.correlated_error`) with this product's kernel."""
+    return dem_error.correlated_error(rng, shape, sigma, kernel_cells)
 
 
 # ---------------------------------------------------------------- the products

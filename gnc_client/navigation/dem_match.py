@@ -35,6 +35,16 @@ zero-mean prior of that sigma (ridge least squares per grid cell; two more colum
 Gauss-Newton). Its horizontal share is left to the translation, and ``M`` is computed with the
 tilt columns in the normal equations, so the filter still sees how the fix answers the attitude.
 
+**Bootstrap.** The covariance above treats each DEM-error patch as an independent sample, but
+the fit also reads the error's own gradients as relief: on a canyon, whose relief hardly changes
+along its axis, that noise "information" fills the weak direction, and the fit's sigma came out
+0.2-0.3 m where its error over fresh draws of a 1 m DEM error is 2.5-4.5 m rms along the axis
+(default scene, 320-1160 m up, 10 draws per cloud). With ``bootstrap_draws`` the fit is repeated
+on copies of the DEM window with a new draw of the advertised error model
+(:func:`scenes.dem_error.correlated_error`), and the spread of those fits about the fit is added to
+its covariance: anisotropic, large along the axis and small across it, and wide where the window
+holds several dips.
+
 :class:`DemGrid` is the DEM as a bilinear surface with its gradient (vectorised).
 """
 from __future__ import annotations
@@ -42,6 +52,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from scenes.dem_error import correlated_error
 
 
 @dataclass(frozen=True)
@@ -106,6 +118,9 @@ class DemFix:
     n_points: int
     rms_m: float
     reason: str = ""
+    # the fix's spread over re-drawn DEM errors (see "Bootstrap"); already inside ``covariance``
+    bootstrap_covariance: np.ndarray | None = None
+    bootstrap_draws: int = 0
 
 
 def _fail(why: str, n: int = 0) -> DemFix:
@@ -133,13 +148,20 @@ def translation_attitude_jacobian(J: np.ndarray, w: np.ndarray, lever_m: np.ndar
 def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: DemGrid, sigma_xy_m: float,
                 n_sigma: float = 3.0, max_points: int = 3000, max_grid: int = 25, iterations: int = 10,
                 min_points: int = 100, min_inside_fraction: float = 0.7, huber_k: float = 1.5,
-                tilt_sigma_rad: float = 0.0, rng: np.random.Generator | None = None) -> DemFix:
+                tilt_sigma_rad: float = 0.0, bootstrap_draws: int = 0,
+                rng: np.random.Generator | None = None) -> DemFix:
     """Register a scene-frame cloud on the DEM (see the module docstring).
 
     ``tilt_sigma_rad`` > 0 also fits a tilt of the cloud about the body's horizontal axes, with
-    that prior sigma (the filter's attitude sigma): see "Tilt" in the module docstring."""
+    that prior sigma (the filter's attitude sigma): see "Tilt" in the module docstring.
+    ``bootstrap_draws`` > 0 repeats the fit on that many copies of the DEM with a fresh draw of its
+    error (from ``rng``) and adds their spread to the covariance: see "Bootstrap"."""
     if not (np.isfinite(tilt_sigma_rad) and tilt_sigma_rad >= 0.0):
         raise ValueError(f"match_cloud: tilt_sigma_rad must be finite and >= 0, got {tilt_sigma_rad!r}")
+    if int(bootstrap_draws) != bootstrap_draws or bootstrap_draws < 0:
+        raise ValueError(f"match_cloud: bootstrap_draws must be an integer >= 0, got {bootstrap_draws!r}")
+    if bootstrap_draws > 0 and rng is None:
+        raise ValueError("match_cloud: bootstrap_draws > 0 needs rng (a numpy Generator)")
     pts = np.asarray(points_scene_m, float).reshape(-1, 3)
     pts = pts[np.all(np.isfinite(pts), axis=1)]
     if len(pts) < min_points:
@@ -254,4 +276,39 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         cov[:2, 2] = cov[2, :2] = 0.0
     # with the tilt in the fit, it absorbs its share of an attitude error
     Mth = translation_attitude_jacobian(Jt, w, lever, A)
-    return DemFix(True, t, cov, Mth, int(ok.sum()), float(np.sqrt(s2)))
+    fix = DemFix(True, t, cov, Mth, int(ok.sum()), float(np.sqrt(s2)))
+    if bootstrap_draws > 0:
+        fix = _bootstrap(fix, pts, body_position_m, dem, int(bootstrap_draws), rng, half,
+                         dict(sigma_xy_m=sigma_xy_m, n_sigma=n_sigma, max_points=max_points, max_grid=max_grid,
+                              iterations=iterations, min_points=min_points,
+                              min_inside_fraction=min_inside_fraction, huber_k=huber_k,
+                              tilt_sigma_rad=tilt_sigma_rad))
+    return fix
+
+
+def _bootstrap(fix: DemFix, pts: np.ndarray, body_position_m, dem: DemGrid, draws: int,
+               rng: np.random.Generator, half_m: float, fit_args: dict) -> DemFix:
+    """The fit repeated on ``draws`` copies of the DEM window with a fresh error field each."""
+    pad = half_m + 3.0 * dem.cell_m
+    ny, nx = dem.heights_m.shape
+    c0 = max(int(np.floor((pts[:, 0].min() - pad - dem.x0_m) / dem.cell_m)), 0)
+    c1 = min(int(np.ceil((pts[:, 0].max() + pad - dem.x0_m) / dem.cell_m)) + 1, nx)
+    r0 = max(int(np.floor((pts[:, 1].min() - pad - dem.y0_m) / dem.cell_m)), 0)
+    r1 = min(int(np.ceil((pts[:, 1].max() + pad - dem.y0_m) / dem.cell_m)) + 1, ny)
+    window = dem.heights_m[r0:r1, c0:c1]
+    kernel_cells = 0.5 * dem.correlation_m / dem.cell_m
+    offsets = []
+    for _ in range(draws):
+        noisy = window + correlated_error(rng, window.shape, dem.sigma_m, kernel_cells)
+        d = DemGrid(noisy, dem.x0_m + c0 * dem.cell_m, dem.y0_m + r0 * dem.cell_m, dem.cell_m, dem.sigma_m,
+                    dem.correlation_m)
+        f = match_cloud(pts, body_position_m, d, **fit_args)
+        if f.ok:
+            offsets.append(f.offset_m - fix.offset_m)
+    if len(offsets) < max(2, (draws + 1) // 2):
+        return _fail(f"only {len(offsets)} of {draws} bootstrap fits converged", fix.n_points)
+    dev = np.asarray(offsets)
+    cov_b = dev.T @ dev / len(dev)
+    cov = fix.covariance + cov_b
+    return DemFix(True, fix.offset_m, 0.5 * (cov + cov.T), fix.J_attitude, fix.n_points, fix.rms_m,
+                  bootstrap_covariance=cov_b, bootstrap_draws=len(dev))

@@ -191,6 +191,13 @@ class NavigatorConfig:
     # pseudo-landmark, and only dem_fix_white_xy_m / _z_m of each fix is independent.
     dem_fix_bias: bool = True
     dem_fix_bias_tau_s: float = 20.0
+    # dem_match "Bootstrap": each fix is repeated on this many fresh draws of the DEM's error, and
+    # their spread (2.5-4.5 m rms along the canyon axis, 0.3-1 m across it, where the fit's own
+    # sigma is 0.2-0.3 m) replaces the isotropic xy floor as the bias's covariance. On the logged
+    # fixes of default seed 937608400 the fixes' d^2 against the truth had a median of 89 with the
+    # fit's covariance and 0.84 with the bootstrap's (chi^2_2: 1.39). 0: the floors above.
+    dem_fix_bootstrap_draws: int = 8
+    dem_fix_bootstrap_floor_xy_m: float = 0.5   # the least xy sigma of the bias (8 draws can all agree)
     dem_fix_white_xy_m: float = 2.0
     dem_fix_white_z_m: float = 0.3
     dem_fix_tilt: bool = True               # fit the cloud's tilt too (dem_match "Tilt")
@@ -319,6 +326,9 @@ class TerrainRelativeNavigator:
         self._lidar_prev: dict | None = None      # last Lidar frame: points, scene pose, t_s
         self._lidar_track_points: dict[int, np.ndarray] = {}   # Lidar track id -> last sighting (scene)
         self.dem = None                            # dem_match.DemGrid: Lidar-to-DEM fixes when set
+        # draws the DEM error for the fixes' bootstrap; the loop sets its own seeded subsystem
+        # generator, this default keeps a bare navigator deterministic too
+        self.dem_rng: np.random.Generator = np.random.default_rng(0)
         self._last_dem_fix_t_s = -np.inf
         self._dem_bias_t_s = -np.inf
         self._dem_rejects = 0
@@ -843,7 +853,8 @@ class TerrainRelativeNavigator:
                               self.config.dem_fix_tilt_floor_rad)
                           if self.config.dem_fix_tilt else 0.0)
         fix = match_cloud(pts, st.position_m, self.dem, sig, n_sigma=self.config.dem_fix_n_sigma,
-                          tilt_sigma_rad=tilt_sigma_rad)
+                          tilt_sigma_rad=tilt_sigma_rad, bootstrap_draws=self.config.dem_fix_bootstrap_draws,
+                          rng=self.dem_rng)
         if not fix.ok:
             self._event(t_s, "dropout", lid.name + ".dem", fix.reason)
             return None
@@ -853,14 +864,15 @@ class TerrainRelativeNavigator:
         cfg = self.config
         z = np.asarray(fix.offset_m, float)
         H_l = None
+        local = fix.covariance if fix.bootstrap_covariance is None else fix.covariance - fix.bootstrap_covariance
         if cfg.dem_fix_bias:
-            st, slot = self._dem_bias(t_s)
+            st, slot = self._dem_bias(t_s, self._dem_bias_covariance(fix))
             z = z - st.landmarks_m[slot]
             H_l = {int(slot): np.eye(3)}
             white = np.array([cfg.dem_fix_white_xy_m, cfg.dem_fix_white_xy_m, cfg.dem_fix_white_z_m])
+            R = local * cfg.dem_fix_inflation + np.diag(white**2)
         else:
-            white = np.array([cfg.dem_fix_floor_xy_m, cfg.dem_fix_floor_xy_m, cfg.dem_fix_floor_z_m])
-        R = fix.covariance * cfg.dem_fix_inflation + np.diag(white**2)
+            R = local * cfg.dem_fix_inflation + self._dem_bias_covariance(fix)
         on_dem = pts[np.all(np.isfinite(pts), axis=1)]
         extent_cells = float(np.min(np.ptp(on_dem[:, :2], axis=0))) / self.dem.cell_m if len(on_dem) else 0.0
         axes = [0, 1, 2] if extent_cells >= cfg.dem_fix_min_extent_cells else [2]
@@ -892,15 +904,31 @@ class TerrainRelativeNavigator:
             self.dem_fixes += 1
         return rep
 
-    def _dem_bias(self, t_s: float) -> tuple[E.NavState, int]:
-        """The DEM-fix bias slot brought to ``t_s`` (Gauss-Markov decay), added on first use."""
+    def _dem_bias_covariance(self, fix) -> np.ndarray:
+        """The stationary covariance of the DEM-fix error that consecutive fixes share (3x3).
+
+        With a bootstrap (:mod:`dem_match` "Bootstrap") its spread, the horizontal part floored at
+        ``dem_fix_bootstrap_floor_xy_m`` and the height at ``dem_fix_floor_z_m``; without one the
+        isotropic floors."""
+        cfg = self.config
+        if fix.bootstrap_covariance is None:
+            return np.diag(np.array([cfg.dem_fix_floor_xy_m, cfg.dem_fix_floor_xy_m, cfg.dem_fix_floor_z_m]) ** 2)
+        C = np.array(fix.bootstrap_covariance, float)
+        w, V = np.linalg.eigh(0.5 * (C[:2, :2] + C[:2, :2].T))
+        C[:2, :2] = (V * np.maximum(w, cfg.dem_fix_bootstrap_floor_xy_m ** 2)) @ V.T
+        C[2, 2] = max(C[2, 2], cfg.dem_fix_floor_z_m ** 2)
+        return C
+
+    def _dem_bias(self, t_s: float, stationary: np.ndarray) -> tuple[E.NavState, int]:
+        """The DEM-fix bias slot brought to ``t_s`` (Gauss-Markov decay towards ``stationary``, its
+        covariance now), added on first use."""
         cfg = self.config
         st = self.state
-        sig2 = np.array([cfg.dem_fix_floor_xy_m, cfg.dem_fix_floor_xy_m, cfg.dem_fix_floor_z_m]) ** 2
+        sig2 = np.asarray(stationary, float)
         slot = int(st.landmark_index([DEM_BIAS_ID])[0])
         if slot < 0:
             st = E.add_landmarks(st, [DEM_BIAS_ID], np.zeros((1, 3)), np.zeros((1, 3, E.ROBOT_DIM)), np.eye(3)[None],
-                                 np.diag(sig2)[None], t_s)
+                                 sig2[None], t_s)
             self._dem_bias_t_s = t_s
             return st, st.n_landmarks - 1
         a = float(np.exp(-max(t_s - self._dem_bias_t_s, 0.0) / cfg.dem_fix_bias_tau_s))
@@ -909,7 +937,7 @@ class TerrainRelativeNavigator:
         P = st.covariance.copy()
         P[j, :] *= a
         P[:, j] *= a
-        P[j, j] += (1.0 - a * a) * sig2
+        P[np.ix_(j, j)] += (1.0 - a * a) * sig2
         lm = st.landmarks_m.copy()
         lm[slot] *= a
         return replace(st, covariance=P, landmarks_m=lm), slot

@@ -187,3 +187,81 @@ def test_the_dem_fix_tilt_prior_never_falls_under_its_floor(dem, monkeypatch, fl
     nav.dem = dem
     nav.dem_fix(0.0, sensor_pts)
     assert seen["tilt_sigma_rad"] == pytest.approx(expected_rad, rel=1e-6)
+
+
+def _weak_axis_canyon(x, y):
+    # a trough along (0.5, 0.87) whose relief along the axis is a few decimetres: the fit is sure
+    # across the axis and unsure along it, as on the tiger-stripe canyons
+    across = x * 0.87 - y * 0.5
+    along = x * 0.5 + y * 0.87
+    return (-40.0 * np.exp(-(across / 120.0) ** 2) + 4.0 * np.sin(across / 19.0)
+            + 0.4 * np.sin(along / 41.0) + 0.3 * np.cos(along / 27.0 + across / 90.0))
+
+
+def test_bootstrap_covariance_is_calibrated_where_the_fits_own_is_not():
+    """Against the truth: fix errors over independent draws of a 1 m DEM error (the stereo model).
+    The fit's own covariance reads the error's gradients as relief along the weak axis and is
+    far too small there; with the bootstrap the errors' d^2 are chi^2_2-like."""
+    from scenes.dem_error import correlated_error
+
+    cell = 4.0
+    xs = -600.0 + cell * np.arange(301)
+    X, Y = np.meshgrid(xs, xs)
+    truth = _weak_axis_canyon(X, Y)
+    shift = np.array([3.0, -2.0, 1.0])
+    d2_own, d2_boot, majors = [], [], []
+    for k in range(14):
+        rng = np.random.default_rng(100 + k)
+        dem = DemGrid(truth + correlated_error(rng, truth.shape, 1.0, 2.0), xs[0], xs[0], cell, 1.0, 16.0)
+        x, y = rng.uniform(-180, 180, 3000), rng.uniform(-180, 180, 3000)
+        cloud = np.stack([x, y, _weak_axis_canyon(x, y) + rng.normal(0, 0.05, 3000)], axis=1) - shift
+        fix = match_cloud(cloud, np.array([0.0, 0.0, 900.0]), dem, sigma_xy_m=4.0, tilt_sigma_rad=np.radians(0.2),
+                          bootstrap_draws=8, rng=rng)
+        assert fix.ok, fix.reason
+        assert fix.bootstrap_draws == 8
+        r = fix.offset_m[:2] - shift[:2]
+        own = fix.covariance[:2, :2] - fix.bootstrap_covariance[:2, :2]
+        d2_own.append(r @ np.linalg.solve(own, r))
+        d2_boot.append(r @ np.linalg.solve(fix.covariance[:2, :2], r))
+        w, V = np.linalg.eigh(fix.covariance[:2, :2])
+        majors.append(abs(V[:, 1] @ np.array([0.5, 0.87])))
+    assert np.median(d2_own) > 10.0                      # the over-confidence the bootstrap is for
+    assert 0.3 < np.median(d2_boot) < 4.0                # chi^2_2 median: 1.39
+    assert np.median(majors) > np.cos(np.radians(20.0))  # the large sigma lies along the canyon axis
+
+
+def test_bootstrap_is_deterministic_and_checks_its_arguments(dem):
+    cloud = _cloud(np.random.default_rng(3)) - np.array([2.0, 1.0, 0.5])
+    body = np.array([0.0, 0.0, 1500.0])
+    a = match_cloud(cloud, body, dem, 5.0, bootstrap_draws=4, rng=np.random.default_rng(7))
+    b = match_cloud(cloud, body, dem, 5.0, bootstrap_draws=4, rng=np.random.default_rng(7))
+    assert a.ok and np.array_equal(a.covariance, b.covariance) and np.array_equal(a.offset_m, b.offset_m)
+    plain = match_cloud(cloud, body, dem, 5.0)
+    np.testing.assert_array_equal(plain.offset_m, a.offset_m)        # the bootstrap only widens the covariance
+    assert np.all(np.diag(a.covariance) >= np.diag(plain.covariance))
+    with pytest.raises(ValueError, match="needs rng"):
+        match_cloud(cloud, body, dem, 5.0, bootstrap_draws=4)
+    with pytest.raises(ValueError, match="bootstrap_draws"):
+        match_cloud(cloud, body, dem, 5.0, bootstrap_draws=-1, rng=np.random.default_rng(0))
+
+
+def test_the_fix_bias_covariance_takes_the_bootstrap_with_its_floors():
+    from gnc_client.navigation import fusion as FU
+    from gnc_client.navigation.dem_match import DemFix
+
+    nav_cfg = FU.NavigatorConfig(dem_fix_bootstrap_floor_xy_m=0.5, dem_fix_floor_z_m=0.8)
+    nav = FU.TerrainRelativeNavigator.__new__(FU.TerrainRelativeNavigator)
+    nav.config = nav_cfg
+    u = np.array([0.5, 0.87]) / np.linalg.norm([0.5, 0.87])
+    boot = np.zeros((3, 3))
+    boot[:2, :2] = 25.0 * np.outer(u, u)               # 5 m along the axis, nothing across it
+    boot[2, 2] = 0.01
+    fix = DemFix(True, np.zeros(3), boot + 0.01 * np.eye(3), np.zeros((3, 3)), 100, 1.0, bootstrap_covariance=boot,
+                 bootstrap_draws=8)
+    C = nav._dem_bias_covariance(fix)
+    w, V = np.linalg.eigh(C[:2, :2])
+    np.testing.assert_allclose(w, [0.25, 25.0], rtol=1e-9)            # the across-axis floor, 0.5 m
+    assert abs(V[:, 1] @ u) > 0.999
+    assert C[2, 2] == pytest.approx(0.64)
+    plain = DemFix(True, np.zeros(3), np.eye(3), np.zeros((3, 3)), 100, 1.0)
+    np.testing.assert_allclose(np.diag(nav._dem_bias_covariance(plain)), [16.0, 16.0, 0.64])

@@ -148,14 +148,16 @@ def translation_attitude_jacobian(J: np.ndarray, w: np.ndarray, lever_m: np.ndar
 def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: DemGrid, sigma_xy_m: float,
                 n_sigma: float = 3.0, max_points: int = 3000, max_grid: int = 25, iterations: int = 10,
                 min_points: int = 100, min_inside_fraction: float = 0.7, huber_k: float = 1.5,
-                tilt_sigma_rad: float = 0.0, bootstrap_draws: int = 0,
+                tilt_sigma_rad: float = 0.0, bootstrap_draws: int = 0, bootstrap_points: int = 1000,
                 rng: np.random.Generator | None = None) -> DemFix:
     """Register a scene-frame cloud on the DEM (see the module docstring).
 
     ``tilt_sigma_rad`` > 0 also fits a tilt of the cloud about the body's horizontal axes, with
     that prior sigma (the filter's attitude sigma): see "Tilt" in the module docstring.
     ``bootstrap_draws`` > 0 repeats the fit on that many copies of the DEM with a fresh draw of its
-    error (from ``rng``) and adds their spread to the covariance: see "Bootstrap"."""
+    error (from ``rng``) and adds their spread to the covariance: see "Bootstrap"; each re-fit
+    uses an evenly spaced ``bootstrap_points`` of the cloud (the spread is the DEM error's, which
+    a thinner cloud sees the same; 3000 points made the fix 10 times slower)."""
     if not (np.isfinite(tilt_sigma_rad) and tilt_sigma_rad >= 0.0):
         raise ValueError(f"match_cloud: tilt_sigma_rad must be finite and >= 0, got {tilt_sigma_rad!r}")
     if int(bootstrap_draws) != bootstrap_draws or bootstrap_draws < 0:
@@ -279,7 +281,7 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     fix = DemFix(True, t, cov, Mth, int(ok.sum()), float(np.sqrt(s2)))
     if bootstrap_draws > 0:
         fix = _bootstrap(fix, pts, body_position_m, dem, int(bootstrap_draws), rng, half,
-                         dict(sigma_xy_m=sigma_xy_m, n_sigma=n_sigma, max_points=max_points, max_grid=max_grid,
+                         dict(sigma_xy_m=sigma_xy_m, n_sigma=n_sigma, max_points=bootstrap_points, max_grid=max_grid,
                               iterations=iterations, min_points=min_points,
                               min_inside_fraction=min_inside_fraction, huber_k=huber_k,
                               tilt_sigma_rad=tilt_sigma_rad))

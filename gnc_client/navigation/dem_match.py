@@ -148,7 +148,7 @@ def translation_attitude_jacobian(J: np.ndarray, w: np.ndarray, lever_m: np.ndar
 def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: DemGrid, sigma_xy_m: float,
                 n_sigma: float = 3.0, max_points: int = 3000, max_grid: int = 25, iterations: int = 10,
                 min_points: int = 100, min_inside_fraction: float = 0.7, huber_k: float = 1.5,
-                tilt_sigma_rad: float = 0.0, bootstrap_draws: int = 0, bootstrap_points: int = 1000,
+                tilt_sigma_rad: float = 0.0, bootstrap_draws: int = 0, bootstrap_points: int = 600,
                 rng: np.random.Generator | None = None) -> DemFix:
     """Register a scene-frame cloud on the DEM (see the module docstring).
 
@@ -157,7 +157,7 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     ``bootstrap_draws`` > 0 repeats the fit on that many copies of the DEM with a fresh draw of its
     error (from ``rng``) and adds their spread to the covariance: see "Bootstrap"; each re-fit
     uses an evenly spaced ``bootstrap_points`` of the cloud (the spread is the DEM error's, which
-    a thinner cloud sees the same; 3000 points made the fix 10 times slower)."""
+    a thinner cloud sees the same; 3000 points made the fix 10 times slower, 600 and 1000 score alike)."""
     if not (np.isfinite(tilt_sigma_rad) and tilt_sigma_rad >= 0.0):
         raise ValueError(f"match_cloud: tilt_sigma_rad must be finite and >= 0, got {tilt_sigma_rad!r}")
     if int(bootstrap_draws) != bootstrap_draws or bootstrap_draws < 0:

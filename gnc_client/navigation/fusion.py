@@ -195,9 +195,10 @@ class NavigatorConfig:
     # their spread (2.5-4.5 m rms along the canyon axis, 0.3-1 m across it, where the fit's own
     # sigma is 0.2-0.3 m) replaces the isotropic xy floor as the bias's covariance. On the logged
     # fixes of default seed 937608400 the fixes' d^2 against the truth had a median of 89 with the
-    # fit's covariance and 0.84 with the bootstrap's (chi^2_2: 1.39). 0: the floors above.
-    dem_fix_bootstrap_draws: int = 8
-    dem_fix_bootstrap_floor_xy_m: float = 0.5   # the least xy sigma of the bias (8 draws can all agree)
+    # fit's covariance and 0.65 with 6 draws of 600 points (two more landings: 0.92 and 0.21;
+    # chi^2_2: 1.39). 0: the floors above.
+    dem_fix_bootstrap_draws: int = 6
+    dem_fix_bootstrap_floor_xy_m: float = 0.5   # the least xy sigma of the bias (a few draws can all agree)
     dem_fix_white_xy_m: float = 2.0
     dem_fix_white_z_m: float = 0.3
     dem_fix_tilt: bool = True               # fit the cloud's tilt too (dem_match "Tilt")

@@ -198,6 +198,7 @@ class NavigatorConfig:
     # fit's covariance and 0.65 with 6 draws of 600 points (two more landings: 0.92 and 0.21;
     # chi^2_2: 1.39). 0: the floors above.
     dem_fix_bootstrap_draws: int = 6
+    dem_fix_max_bias_to_position_sigma: float = 2.0   # see _dem_fix_directions
     dem_fix_bootstrap_floor_xy_m: float = 0.5   # the least xy sigma of the bias (a few draws can all agree)
     dem_fix_white_xy_m: float = 2.0
     dem_fix_white_z_m: float = 0.3
@@ -876,12 +877,10 @@ class TerrainRelativeNavigator:
             R = local * cfg.dem_fix_inflation + self._dem_bias_covariance(fix)
         on_dem = pts[np.all(np.isfinite(pts), axis=1)]
         extent_cells = float(np.min(np.ptp(on_dem[:, :2], axis=0))) / self.dem.cell_m if len(on_dem) else 0.0
-        axes = [0, 1, 2] if extent_cells >= cfg.dem_fix_min_extent_cells else [2]
-        if len(axes) < 3:
-            keep = axes
-            z, H, R = z[keep], H[keep], R[np.ix_(keep, keep)]
-            if H_l is not None:
-                H_l = {k: v[keep] for k, v in H_l.items()}
+        Q = self._dem_fix_directions(fix, st.position_covariance, extent_cells)
+        z, H, R = Q @ z, Q @ H, Q @ R @ Q.T
+        if H_l is not None:
+            H_l = {k: Q @ v for k, v in H_l.items()}
         self.state, rep = E.observe_robot(st, "dem_fix", z, H, R, self.config.filter.gate_probability, H_l)
         self.reports.append(rep)
         if rep.n_accepted == 0:
@@ -893,8 +892,7 @@ class TerrainRelativeNavigator:
                 # innovation so that the next fix can pull it back
                 st = self.state
                 P = st.covariance.copy()
-                widen = np.zeros(3)
-                widen[axes] = np.asarray(z, float)
+                widen = Q.T @ np.asarray(z, float)          # the innovation, back on the scene axes
                 P[0:3, 0:3] += np.diag(widen**2)
                 self.state = replace(st, covariance=P)
                 self._dem_rejects = 0
@@ -904,6 +902,30 @@ class TerrainRelativeNavigator:
             self._dem_rejects = 0
             self.dem_fixes += 1
         return rep
+
+    def _dem_fix_directions(self, fix, position_covariance: np.ndarray, extent_cells: float) -> np.ndarray:
+        """The scene directions (rows of unit vectors, height last) along which a fix is used.
+
+        The height always. The horizontal only over a cloud of at least ``dem_fix_min_extent_cells``,
+        and then each principal direction of the fix's shared error only where that error's sigma
+        is at most ``dem_fix_max_bias_to_position_sigma`` times the position's sigma along it: a
+        fix that knows a direction far worse than the filter adds next to nothing to the position,
+        but its bias slot still takes the innovation, and later fixes then split their innovation
+        against that junk (hazard_at_target seed 3364713721: fixes with a 20-55 m sigma along the
+        canyon axis and a 13 m position sigma, then one fix moved the position 16 m the wrong way).
+        """
+        cfg = self.config
+        rows = []
+        if extent_cells >= cfg.dem_fix_min_extent_cells:
+            w, V = np.linalg.eigh(self._dem_bias_covariance(fix)[:2, :2])
+            P = np.asarray(position_covariance, float)[:2, :2]
+            for k in range(2):
+                u = V[:, k]
+                if (fix.bootstrap_covariance is None
+                        or np.sqrt(w[k]) <= cfg.dem_fix_max_bias_to_position_sigma * np.sqrt(float(u @ P @ u))):
+                    rows.append([u[0], u[1], 0.0])
+        rows.append([0.0, 0.0, 1.0])
+        return np.array(rows)
 
     def _dem_bias_covariance(self, fix) -> np.ndarray:
         """The stationary covariance of the DEM-fix error that consecutive fixes share (3x3).

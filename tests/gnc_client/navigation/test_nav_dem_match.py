@@ -265,3 +265,25 @@ def test_the_fix_bias_covariance_takes_the_bootstrap_with_its_floors():
     assert C[2, 2] == pytest.approx(0.64)
     plain = DemFix(True, np.zeros(3), np.eye(3), np.zeros((3, 3)), 100, 1.0)
     np.testing.assert_allclose(np.diag(nav._dem_bias_covariance(plain)), [16.0, 16.0, 0.64])
+
+
+def test_a_fix_is_used_only_along_the_directions_it_knows_better_than_the_filter():
+    from gnc_client.navigation import fusion as FU
+    from gnc_client.navigation.dem_match import DemFix
+
+    nav = FU.TerrainRelativeNavigator.__new__(FU.TerrainRelativeNavigator)
+    nav.config = FU.NavigatorConfig(dem_fix_max_bias_to_position_sigma=2.0, dem_fix_min_extent_cells=16.0)
+    axis = np.array([0.0, 1.0])                          # a canyon along y: 30 m sigma along it, 1 m across
+    boot = np.diag([1.0, 900.0, 0.04])
+    fix = DemFix(True, np.zeros(3), boot + 0.01 * np.eye(3), np.zeros((3, 3)), 100, 1.0, bootstrap_covariance=boot,
+                 bootstrap_draws=6)
+    narrow = np.diag([100.0, 100.0, 4.0])               # 10 m position sigma: 30 m > 2 x 10 m, the axis is dropped
+    Q = nav._dem_fix_directions(fix, narrow, extent_cells=40.0)
+    assert Q.shape == (2, 3)
+    assert abs(Q[0, :2] @ axis) < 1e-9 and abs(abs(Q[0, 0]) - 1.0) < 1e-9
+    np.testing.assert_array_equal(Q[-1], [0.0, 0.0, 1.0])
+    wide = np.diag([400.0, 400.0, 4.0])                 # 20 m: 30 m <= 40 m, both kept
+    assert nav._dem_fix_directions(fix, wide, extent_cells=40.0).shape == (3, 3)
+    np.testing.assert_array_equal(nav._dem_fix_directions(fix, wide, extent_cells=10.0), [[0.0, 0.0, 1.0]])
+    plain = DemFix(True, np.zeros(3), np.eye(3), np.zeros((3, 3)), 100, 1.0)   # no bootstrap: the old rule
+    assert nav._dem_fix_directions(plain, narrow, extent_cells=40.0).shape == (3, 3)

@@ -868,7 +868,13 @@ class TerrainRelativeNavigator:
         H_l = None
         local = fix.covariance if fix.bootstrap_covariance is None else fix.covariance - fix.bootstrap_covariance
         if cfg.dem_fix_bias:
-            st, slot = self._dem_bias(t_s, self._dem_bias_covariance(fix))
+            # the slot's stationary covariance no wider than the fix is ever used: a 50 m along-axis
+            # sigma of an unused direction would stay in the slot for tens of seconds and take the
+            # later, usable fixes' innovation
+            shared = self._dem_bias_covariance(fix)
+            if fix.bootstrap_covariance is not None:
+                shared = self._cap_to_position(shared, st.position_covariance)
+            st, slot = self._dem_bias(t_s, shared)
             z = z - st.landmarks_m[slot]
             H_l = {int(slot): np.eye(3)}
             white = np.array([cfg.dem_fix_white_xy_m, cfg.dem_fix_white_xy_m, cfg.dem_fix_white_z_m])
@@ -926,6 +932,17 @@ class TerrainRelativeNavigator:
                     rows.append([u[0], u[1], 0.0])
         rows.append([0.0, 0.0, 1.0])
         return np.array(rows)
+
+    def _cap_to_position(self, C: np.ndarray, position_covariance: np.ndarray) -> np.ndarray:
+        """``C`` (3x3) with each horizontal principal sigma at most ``dem_fix_max_bias_to_position_sigma``
+        times the position's sigma along it."""
+        C = np.array(C, float)
+        w, V = np.linalg.eigh(0.5 * (C[:2, :2] + C[:2, :2].T))
+        P = np.asarray(position_covariance, float)[:2, :2]
+        cap = np.array([self.config.dem_fix_max_bias_to_position_sigma ** 2 * float(V[:, k] @ P @ V[:, k])
+                        for k in range(2)])
+        C[:2, :2] = (V * np.minimum(w, cap)) @ V.T
+        return C
 
     def _dem_bias_covariance(self, fix) -> np.ndarray:
         """The stationary covariance of the DEM-fix error that consecutive fixes share (3x3).

@@ -287,3 +287,12 @@ def test_a_fix_is_used_only_along_the_directions_it_knows_better_than_the_filter
     np.testing.assert_array_equal(nav._dem_fix_directions(fix, wide, extent_cells=10.0), [[0.0, 0.0, 1.0]])
     plain = DemFix(True, np.zeros(3), np.eye(3), np.zeros((3, 3)), 100, 1.0)   # no bootstrap: the old rule
     assert nav._dem_fix_directions(plain, narrow, extent_cells=40.0).shape == (3, 3)
+
+
+def test_the_bias_slot_never_takes_a_sigma_the_fix_would_not_be_used_with():
+    from gnc_client.navigation import fusion as FU
+
+    nav = FU.TerrainRelativeNavigator.__new__(FU.TerrainRelativeNavigator)
+    nav.config = FU.NavigatorConfig(dem_fix_max_bias_to_position_sigma=2.0)
+    C = nav._cap_to_position(np.diag([1.0, 900.0, 0.5]), np.diag([100.0, 100.0, 4.0]))
+    np.testing.assert_allclose(C, np.diag([1.0, 400.0, 0.5]), atol=1e-9)      # 30 m along y capped at 2 x 10 m

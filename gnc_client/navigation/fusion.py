@@ -298,6 +298,15 @@ def _spread(uv: np.ndarray, priority: np.ndarray, n_max: int, width: int, height
     return chosen[:n_max]
 
 
+def _with_horizontal_variances(C: np.ndarray, new_variances) -> np.ndarray:
+    """A copy of the 3x3 ``C`` whose horizontal block keeps its principal directions ``V`` and takes
+    the variances ``new_variances(w, V)`` in place of its own ``w``."""
+    C = np.array(C, float)
+    w, V = np.linalg.eigh(0.5 * (C[:2, :2] + C[:2, :2].T))
+    C[:2, :2] = (V * new_variances(w, V)) @ V.T
+    return C
+
+
 class TerrainRelativeNavigator:
     """The navigation block of the loop (thin orchestration over :mod:`ekf_slam`)."""
 
@@ -936,13 +945,9 @@ class TerrainRelativeNavigator:
     def _cap_to_position(self, C: np.ndarray, position_covariance: np.ndarray) -> np.ndarray:
         """``C`` (3x3) with each horizontal principal sigma at most ``dem_fix_max_bias_to_position_sigma``
         times the position's sigma along it."""
-        C = np.array(C, float)
-        w, V = np.linalg.eigh(0.5 * (C[:2, :2] + C[:2, :2].T))
         P = np.asarray(position_covariance, float)[:2, :2]
-        cap = np.array([self.config.dem_fix_max_bias_to_position_sigma ** 2 * float(V[:, k] @ P @ V[:, k])
-                        for k in range(2)])
-        C[:2, :2] = (V * np.minimum(w, cap)) @ V.T
-        return C
+        ratio2 = self.config.dem_fix_max_bias_to_position_sigma ** 2
+        return _with_horizontal_variances(C, lambda w, V: np.minimum(w, ratio2 * np.einsum("ik,ij,jk->k", V, P, V)))
 
     def _dem_bias_covariance(self, fix) -> np.ndarray:
         """The stationary covariance of the DEM-fix error that consecutive fixes share (3x3).
@@ -953,9 +958,8 @@ class TerrainRelativeNavigator:
         cfg = self.config
         if fix.bootstrap_covariance is None:
             return np.diag(np.array([cfg.dem_fix_floor_xy_m, cfg.dem_fix_floor_xy_m, cfg.dem_fix_floor_z_m]) ** 2)
-        C = np.array(fix.bootstrap_covariance, float)
-        w, V = np.linalg.eigh(0.5 * (C[:2, :2] + C[:2, :2].T))
-        C[:2, :2] = (V * np.maximum(w, cfg.dem_fix_bootstrap_floor_xy_m ** 2)) @ V.T
+        C = _with_horizontal_variances(fix.bootstrap_covariance,
+                                       lambda w, V: np.maximum(w, cfg.dem_fix_bootstrap_floor_xy_m ** 2))
         C[2, 2] = max(C[2, 2], cfg.dem_fix_floor_z_m ** 2)
         return C
 

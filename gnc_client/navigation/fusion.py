@@ -198,7 +198,9 @@ class NavigatorConfig:
     # fit's covariance and 0.65 with 6 draws of 600 points (two more landings: 0.92 and 0.21;
     # chi^2_2: 1.39). 0: the floors above.
     dem_fix_bootstrap_draws: int = 6
-    dem_fix_max_bias_to_position_sigma: float = 2.0   # see _dem_fix_directions
+    # see _dem_fix_directions; off (inf) by default: at 2.0, 2 of 6 hazard_at_target seeds ended
+    # 20 and 33 m off with NEES medians of 63 and 279 (every fix used: 8 and 21 m, 14.5 and 10.4)
+    dem_fix_max_bias_to_position_sigma: float = float("inf")
     dem_fix_bootstrap_floor_xy_m: float = 0.5   # the least xy sigma of the bias (a few draws can all agree)
     dem_fix_white_xy_m: float = 2.0
     dem_fix_white_z_m: float = 0.3

@@ -150,7 +150,7 @@ class NavigationBlock:
         config = NavigatorConfig(filter=E.FilterConfig(
             imu_noise=noise, max_landmarks=nav_cfg.max_landmarks,
             omega_scene_rad_per_s=tuple(float(w) for w in gravity.rotation_rate_scene_rad_per_s)),
-            lidar_landmarks=nav_cfg.lidar_landmarks)
+            lidar_landmarks=nav_cfg.lidar_landmarks, dem_fix_bootstrap_draws=nav_cfg.dem_fix_bootstrap_draws)
         features = FT.FeatureConfig(detector=nav_cfg.detector)
         cameras = []
         sensors = {}

@@ -367,6 +367,9 @@ class Navigation:
     orbital_sun_azimuth_deg: float = spec(120.0, lo=-360.0, hi=360.0, doc="illumination of the prior map")
     orbital_sun_elevation_deg: float = spec(25.0, lo=-90.0, hi=90.0)
     lidar_landmarks: bool = spec(False, doc="also track features of the Lidar elevation image as 3-D landmarks")
+    dem_fix_bootstrap_draws: int = spec(0, lo=0, hi=64,
+                                        doc="re-fit each Lidar-to-DEM fix on this many fresh draws of the DEM error and "
+                                            "use their spread as its covariance (0: fixed floors; README Navigation)")
     mode: str = spec("slam", choices=("slam", "imu_only"),
                      doc="imu_only: dead reckoning from the initial estimate (no sensor aiding), for comparison")
 

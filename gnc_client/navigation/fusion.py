@@ -196,8 +196,13 @@ class NavigatorConfig:
     # sigma is 0.2-0.3 m) replaces the isotropic xy floor as the bias's covariance. On the logged
     # fixes of default seed 937608400 the fixes' d^2 against the truth had a median of 89 with the
     # fit's covariance and 0.65 with 6 draws of 600 points (two more landings: 0.92 and 0.21;
-    # chi^2_2: 1.39). 0: the floors above.
-    dem_fix_bootstrap_draws: int = 6
+    # chi^2_2: 1.39). Off (0: the floors above) by default: on hazard_at_target 6 draws took the
+    # per-flight NEES medians of 10 seeds from 5.6-104 to 5.2-28 at a like error (median 7.8 m
+    # against 9.2 m), but on the default scene the first 4 campaign seeds were worse at the HDA
+    # maps (seed 1969688869: 6-10 m off from 800 m down against 1-1.4 m, 8.2 m at touchdown).
+    # The bootstrap's sigma is about 1.5 times the fixes' real error (the d^2 medians), so the
+    # along-axis position converged slower from the gate; a calibrated scale is the next step.
+    dem_fix_bootstrap_draws: int = 0
     # see _dem_fix_directions; off (inf) by default: at 2.0, 2 of 6 hazard_at_target seeds ended
     # 20 and 33 m off with NEES medians of 63 and 279 (every fix used: 8 and 21 m, 14.5 and 10.4)
     dem_fix_max_bias_to_position_sigma: float = float("inf")

@@ -203,6 +203,11 @@ class NavigatorConfig:
     # The bootstrap's sigma is about 1.5 times the fixes' real error (the d^2 medians), so the
     # along-axis position converged slower from the gate; a calibrated scale is the next step.
     dem_fix_bootstrap_draws: int = 0
+    # times the bootstrap's covariance before the filter uses it. 0.45 (the d^2 medians' mean
+    # ratio to chi^2_2's) flew default seeds 1969688869 and 3813065735 at 0.4-2.7 and 1.6-4.4 m off
+    # at the HDA maps (floors: 0.8-1.4 and 1.9-5.3 m; scale 1: 5.7-10.4 and 3.1-9.0 m), NEES
+    # medians 8.1 and 8.9 (floors 11.3 and 10.5): the candidate default, not yet flown on a campaign
+    dem_fix_bootstrap_variance_scale: float = 1.0
     # see _dem_fix_directions; off (inf) by default: at 2.0, 2 of 6 hazard_at_target seeds ended
     # 20 and 33 m off with NEES medians of 63 and 279 (every fix used: 8 and 21 m, 14.5 and 10.4)
     dem_fix_max_bias_to_position_sigma: float = float("inf")
@@ -303,6 +308,16 @@ def _spread(uv: np.ndarray, priority: np.ndarray, n_max: int, width: int, height
     chosen = order[first]
     chosen = chosen[np.argsort(-priority[chosen], kind="stable")]
     return chosen[:n_max]
+
+
+def _scale_bootstrap(fix, scale: float):
+    """``fix`` with its bootstrap covariance (and that share of its covariance) times ``scale``."""
+    if not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"NavigatorConfig.dem_fix_bootstrap_variance_scale must be finite and > 0, got {scale!r}")
+    if fix.bootstrap_covariance is None or scale == 1.0:
+        return fix
+    boot = scale * np.asarray(fix.bootstrap_covariance, float)
+    return replace(fix, covariance=fix.covariance - fix.bootstrap_covariance + boot, bootstrap_covariance=boot)
 
 
 def _with_horizontal_variances(C: np.ndarray, new_variances) -> np.ndarray:
@@ -876,6 +891,7 @@ class TerrainRelativeNavigator:
         if not fix.ok:
             self._event(t_s, "dropout", lid.name + ".dem", fix.reason)
             return None
+        fix = _scale_bootstrap(fix, self.config.dem_fix_bootstrap_variance_scale)
         H = np.zeros((3, E.ROBOT_DIM))
         H[:, 0:3] = np.eye(3)
         H[:, 6:9] = fix.J_attitude

@@ -296,3 +296,21 @@ def test_the_bias_slot_never_takes_a_sigma_the_fix_would_not_be_used_with():
     nav.config = FU.NavigatorConfig(dem_fix_max_bias_to_position_sigma=2.0)
     C = nav._cap_to_position(np.diag([1.0, 900.0, 0.5]), np.diag([100.0, 100.0, 4.0]))
     np.testing.assert_allclose(C, np.diag([1.0, 400.0, 0.5]), atol=1e-9)      # 30 m along y capped at 2 x 10 m
+
+
+def test_the_bootstrap_scale_scales_only_the_bootstrap_share():
+    from gnc_client.navigation import fusion as FU
+    from gnc_client.navigation.dem_match import DemFix
+
+    boot = np.diag([4.0, 9.0, 0.25])
+    fix = DemFix(True, np.ones(3), boot + 0.5 * np.eye(3), np.zeros((3, 3)), 100, 1.0, bootstrap_covariance=boot,
+                 bootstrap_draws=6)
+    half = FU._scale_bootstrap(fix, 0.5)
+    np.testing.assert_allclose(half.bootstrap_covariance, 0.5 * boot)
+    np.testing.assert_allclose(half.covariance, 0.5 * boot + 0.5 * np.eye(3))
+    np.testing.assert_array_equal(half.offset_m, fix.offset_m)
+    assert FU._scale_bootstrap(fix, 1.0) is fix
+    plain = DemFix(True, np.ones(3), np.eye(3), np.zeros((3, 3)), 100, 1.0)
+    assert FU._scale_bootstrap(plain, 0.5) is plain
+    with pytest.raises(ValueError, match="dem_fix_bootstrap_variance_scale"):
+        FU._scale_bootstrap(fix, 0.0)

@@ -204,9 +204,10 @@ class NavigatorConfig:
     # along-axis position converged slower from the gate; a calibrated scale is the next step.
     dem_fix_bootstrap_draws: int = 0
     # times the bootstrap's covariance before the filter uses it. 0.45 (the d^2 medians' mean
-    # ratio to chi^2_2's) flew default seeds 1969688869 and 3813065735 at 0.4-2.7 and 1.6-4.4 m off
-    # at the HDA maps (floors: 0.8-1.4 and 1.9-5.3 m; scale 1: 5.7-10.4 and 3.1-9.0 m), NEES
-    # medians 8.1 and 8.9 (floors 11.3 and 10.5): the candidate default, not yet flown on a campaign
+    # ratio to chi^2_2's) on four default seeds, at the HDA maps against the floors: one alike
+    # (1969688869: 0.4-2.7 m against 0.8-1.4 m), one a little closer (3813065735: 1.6-4.4 against
+    # 1.9-5.3 m), two worse (937608400: 7.9-12.4 against 1.9-7.0 m; 2240967835: 2.9-5.5 against 0.5-2.9 m); the
+    # persistent DEM error is not a 20 s Gauss-Markov process, whatever its sigma
     dem_fix_bootstrap_variance_scale: float = 1.0
     # see _dem_fix_directions; off (inf) by default: at 2.0, 2 of 6 hazard_at_target seeds ended
     # 20 and 33 m off with NEES medians of 63 and 279 (every fix used: 8 and 21 m, 14.5 and 10.4)

@@ -291,12 +291,12 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
 def _bootstrap(fix: DemFix, pts: np.ndarray, body_position_m, dem: DemGrid, draws: int,
                rng: np.random.Generator, half_m: float, fit_args: dict) -> DemFix:
     """The fit repeated on ``draws`` copies of the DEM window with a fresh error field each."""
-    pad = half_m + 3.0 * dem.cell_m
+    pad_m = half_m + 3.0 * dem.cell_m
     ny, nx = dem.heights_m.shape
-    c0 = max(int(np.floor((pts[:, 0].min() - pad - dem.x0_m) / dem.cell_m)), 0)
-    c1 = min(int(np.ceil((pts[:, 0].max() + pad - dem.x0_m) / dem.cell_m)) + 1, nx)
-    r0 = max(int(np.floor((pts[:, 1].min() - pad - dem.y0_m) / dem.cell_m)), 0)
-    r1 = min(int(np.ceil((pts[:, 1].max() + pad - dem.y0_m) / dem.cell_m)) + 1, ny)
+    c0 = max(int(np.floor((pts[:, 0].min() - pad_m - dem.x0_m) / dem.cell_m)), 0)
+    c1 = min(int(np.ceil((pts[:, 0].max() + pad_m - dem.x0_m) / dem.cell_m)) + 1, nx)
+    r0 = max(int(np.floor((pts[:, 1].min() - pad_m - dem.y0_m) / dem.cell_m)), 0)
+    r1 = min(int(np.ceil((pts[:, 1].max() + pad_m - dem.y0_m) / dem.cell_m)) + 1, ny)
     window = dem.heights_m[r0:r1, c0:c1]
     kernel_cells = 0.5 * dem.correlation_m / dem.cell_m
     offsets = []

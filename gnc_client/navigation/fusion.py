@@ -900,23 +900,22 @@ class TerrainRelativeNavigator:
         z = np.asarray(fix.offset_m, float)
         H_l = None
         local = fix.covariance if fix.bootstrap_covariance is None else fix.covariance - fix.bootstrap_covariance
+        shared = self._dem_bias_covariance(fix)
+        Q = self._dem_fix_directions(shared, fix.bootstrap_covariance is not None, st.position_covariance,
+                                     self._cloud_extent_cells(pts))
         if cfg.dem_fix_bias:
             # the slot's stationary covariance no wider than the fix is ever used: a 50 m along-axis
             # sigma of an unused direction would stay in the slot for tens of seconds and take the
             # later, usable fixes' innovation
-            shared = self._dem_bias_covariance(fix)
-            if fix.bootstrap_covariance is not None:
-                shared = self._cap_to_position(shared, st.position_covariance)
-            st, slot = self._dem_bias(t_s, shared)
+            slot_cov = (self._cap_to_position(shared, st.position_covariance)
+                        if fix.bootstrap_covariance is not None else shared)
+            st, slot = self._dem_bias(t_s, slot_cov)
             z = z - st.landmarks_m[slot]
             H_l = {int(slot): np.eye(3)}
             white = np.array([cfg.dem_fix_white_xy_m, cfg.dem_fix_white_xy_m, cfg.dem_fix_white_z_m])
             R = local * cfg.dem_fix_inflation + np.diag(white**2)
         else:
-            R = local * cfg.dem_fix_inflation + self._dem_bias_covariance(fix)
-        on_dem = pts[np.all(np.isfinite(pts), axis=1)]
-        extent_cells = float(np.min(np.ptp(on_dem[:, :2], axis=0))) / self.dem.cell_m if len(on_dem) else 0.0
-        Q = self._dem_fix_directions(fix, st.position_covariance, extent_cells)
+            R = local * cfg.dem_fix_inflation + shared
         z, H, R = Q @ z, Q @ H, Q @ R @ Q.T
         if H_l is not None:
             H_l = {k: Q @ v for k, v in H_l.items()}
@@ -942,8 +941,16 @@ class TerrainRelativeNavigator:
             self.dem_fixes += 1
         return rep
 
-    def _dem_fix_directions(self, fix, position_covariance: np.ndarray, extent_cells: float) -> np.ndarray:
-        """The scene directions (rows of unit vectors, height last) along which a fix is used.
+    def _cloud_extent_cells(self, points_scene_m: np.ndarray) -> float:
+        """The smaller side of the cloud's horizontal bounding box, in DEM cells."""
+        on_dem = points_scene_m[np.all(np.isfinite(points_scene_m), axis=1)]
+        return float(np.min(np.ptp(on_dem[:, :2], axis=0))) / self.dem.cell_m if len(on_dem) else 0.0
+
+    def _dem_fix_directions(self, shared: np.ndarray, bootstrapped: bool, position_covariance: np.ndarray,
+                            extent_cells: float) -> np.ndarray:
+        """The scene directions (rows of unit vectors, height last) along which a fix is used;
+        ``shared``: its shared-error covariance (:meth:`_dem_bias_covariance`), ``bootstrapped``:
+        whether that came from a bootstrap (the rule below needs one).
 
         The height always. The horizontal only over a cloud of at least ``dem_fix_min_extent_cells``,
         and then each principal direction of the fix's shared error only where that error's sigma
@@ -956,11 +963,11 @@ class TerrainRelativeNavigator:
         cfg = self.config
         rows = []
         if extent_cells >= cfg.dem_fix_min_extent_cells:
-            w, V = np.linalg.eigh(self._dem_bias_covariance(fix)[:2, :2])
+            w, V = np.linalg.eigh(np.asarray(shared, float)[:2, :2])
             P = np.asarray(position_covariance, float)[:2, :2]
             for k in range(2):
                 u = V[:, k]
-                if (fix.bootstrap_covariance is None
+                if (not bootstrapped
                         or np.sqrt(w[k]) <= cfg.dem_fix_max_bias_to_position_sigma * np.sqrt(float(u @ P @ u))):
                     rows.append([u[0], u[1], 0.0])
         rows.append([0.0, 0.0, 1.0])

@@ -278,15 +278,16 @@ def test_a_fix_is_used_only_along_the_directions_it_knows_better_than_the_filter
     fix = DemFix(True, np.zeros(3), boot + 0.01 * np.eye(3), np.zeros((3, 3)), 100, 1.0, bootstrap_covariance=boot,
                  bootstrap_draws=6)
     narrow = np.diag([100.0, 100.0, 4.0])               # 10 m position sigma: 30 m > 2 x 10 m, the axis is dropped
-    Q = nav._dem_fix_directions(fix, narrow, extent_cells=40.0)
+    Q = nav._dem_fix_directions(nav._dem_bias_covariance(fix), True, narrow, extent_cells=40.0)
     assert Q.shape == (2, 3)
     assert abs(Q[0, :2] @ axis) < 1e-9 and abs(abs(Q[0, 0]) - 1.0) < 1e-9
     np.testing.assert_array_equal(Q[-1], [0.0, 0.0, 1.0])
     wide = np.diag([400.0, 400.0, 4.0])                 # 20 m: 30 m <= 40 m, both kept
-    assert nav._dem_fix_directions(fix, wide, extent_cells=40.0).shape == (3, 3)
-    np.testing.assert_array_equal(nav._dem_fix_directions(fix, wide, extent_cells=10.0), [[0.0, 0.0, 1.0]])
+    assert nav._dem_fix_directions(nav._dem_bias_covariance(fix), True, wide, extent_cells=40.0).shape == (3, 3)
+    np.testing.assert_array_equal(nav._dem_fix_directions(nav._dem_bias_covariance(fix), True, wide, extent_cells=10.0),
+                                  [[0.0, 0.0, 1.0]])
     plain = DemFix(True, np.zeros(3), np.eye(3), np.zeros((3, 3)), 100, 1.0)   # no bootstrap: the old rule
-    assert nav._dem_fix_directions(plain, narrow, extent_cells=40.0).shape == (3, 3)
+    assert nav._dem_fix_directions(nav._dem_bias_covariance(plain), False, narrow, extent_cells=40.0).shape == (3, 3)
 
 
 def test_the_bias_slot_never_takes_a_sigma_the_fix_would_not_be_used_with():

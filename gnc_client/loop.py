@@ -167,6 +167,8 @@ class LoopState:
     command_N: np.ndarray = field(default_factory=lambda: np.zeros(3))
     deadline_misses: int = 0
     block_wall_s: dict = field(default_factory=dict)
+    # how far the terrain-anchored site has moved with the navigation's corrections (not retargets)
+    site_shift_m: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
 
 class _Timer:
@@ -490,8 +492,41 @@ class LandingSimulation:
                        score=decision.score, goodness=decision.goodness)
             st.target_m = new
             st.retargets += 1
+            self._anchor_site(decision.reason)
             if not pre_loop:
                 self._plan(reason="retarget")
+        elif (decision.safe_site_known and math.isfinite(decision.current_score) and decision.current_score > 0
+              and self.nav.site_m() is None):
+            self._anchor_site(decision.reason)   # the current target, judged safe on this map
+
+    def _anchor_site(self, reason: str) -> None:
+        """Hold the target relative to the terrain from now on (``[hda] anchor_site``)."""
+        st = self.state
+        if not self.scene.hda.anchor_site:
+            return
+        sigma = self.scene.hda.map_cell_m / math.sqrt(12.0)
+        self.nav.anchor_site(st.t_s, st.target_m, placement_sigma_m=sigma)
+        rel = self.nav.site_relative_covariance()
+        self.event("site_anchor", site_m=st.target_m, reason=reason,
+                   relative_sigma_xy_m=np.sqrt(np.clip(np.diag(rel)[:2], 0, None)))
+
+    def _follow_site(self) -> None:
+        """Move the target (and the plan with it) to where the navigation now puts the anchored site."""
+        st = self.state
+        site = self.nav.site_m()
+        if site is None:
+            return
+        d = site[:2] - st.target_m[:2]
+        if not np.any(d):
+            return
+        st.target_m = np.array([site[0], site[1], st.target_m[2]])
+        st.site_shift_m = st.site_shift_m + d
+        ctl = self.controller
+        if ctl.target_m is not None:
+            ctl.target_m = st.target_m.copy()
+        if ctl.reference is not None:
+            ctl.reference = dataclasses.replace(ctl.reference,
+                                                position_m=ctl.reference.position_m + np.array([d[0], d[1], 0.0]))
 
     def _hda_scan(self, est) -> None:
         """One Lidar scan with the sensor gimballed onto the current target (like ALHAT's HDS).
@@ -707,6 +742,7 @@ class LandingSimulation:
         self._capture_due()
         for ev in self.nav.drain_events():
             self.recorder.event(ev)
+        self._follow_site()
         # 4. HDA at its rate
         if st.t_s + 1e-9 >= st.next_hda_t_s:
             st.next_hda_t_s = st.t_s + 1.0 / s.hda.rate_hz
@@ -753,7 +789,8 @@ class LandingSimulation:
             "sigma_x_m": sig_p[0], "sigma_y_m": sig_p[1], "sigma_z_m": sig_p[2],
             "sigma_vx_m_per_s": sig_v[0], "sigma_vy_m_per_s": sig_v[1], "sigma_vz_m_per_s": sig_v[2],
             "altitude_m": self._true_altitude(), "target_x_m": st.target_m[0], "target_y_m": st.target_m[1],
-            "target_z_m": st.target_m[2], "nees": nees, "landmarks": len(est.landmark_ids),
+            "target_z_m": st.target_m[2], "site_shift_x_m": st.site_shift_m[0], "site_shift_y_m": st.site_shift_m[1],
+            "nees": nees, "landmarks": len(est.landmark_ids),
             "att_err_x_rad": att_err[0], "att_err_y_rad": att_err[1], "att_err_z_rad": att_err[2],
             "sigma_att_x_rad": sig_a[0], "sigma_att_y_rad": sig_a[1], "sigma_att_z_rad": sig_a[2],
         })

@@ -231,6 +231,16 @@ class NavigationBlock:
     def nees(self, position_m, velocity_m_per_s, attitude_wxyz) -> float:
         return float(self.navigator.nees(position_m, velocity_m_per_s, attitude_wxyz))
 
+    def anchor_site(self, t_s: float, site_m, placement_sigma_m: float = 0.0) -> None:
+        """Hold the landing site relative to the terrain (:meth:`TerrainRelativeNavigator.anchor_site`)."""
+        self.navigator.anchor_site(t_s, site_m, placement_sigma_m)
+
+    def site_m(self):
+        return self.navigator.site_m()
+
+    def site_relative_covariance(self):
+        return self.navigator.site_relative_covariance()
+
     def T_scene_sensor(self, estimate, sensor: str) -> np.ndarray:
         return pose_to_transform(estimate.position_m, estimate.attitude_wxyz) @ self.T_body_sensor[sensor]
 

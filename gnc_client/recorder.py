@@ -53,6 +53,7 @@ TRAJECTORY_COLUMNS = (
     "sigma_x_m", "sigma_y_m", "sigma_z_m", "sigma_vx_m_per_s", "sigma_vy_m_per_s", "sigma_vz_m_per_s",
     "altitude_m", "target_x_m", "target_y_m", "target_z_m", "nees", "landmarks",
     "att_err_x_rad", "att_err_y_rad", "att_err_z_rad", "sigma_att_x_rad", "sigma_att_y_rad", "sigma_att_z_rad",
+    "site_shift_x_m", "site_shift_y_m",
 )
 
 

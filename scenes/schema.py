@@ -400,6 +400,10 @@ class Hda:
     max_divert_m: float = spec(40.0, lo=0.0, hi=1e5,
                                doc="retargets stay within this distance of the nominal target (the landing "
                                    "requirement's circle less the landing error); the HDA map is centred there")
+    anchor_site: bool = spec(True, doc="hold the chosen site relative to the terrain: it enters the navigation "
+                                       "filter as a point correlated with the pose of the map that chose it, so "
+                                       "later absolute fixes move it with the lander (false: fly it as a fixed "
+                                       "scene point)")
     scan_dither_max: int = spec(3, lo=1, hi=8,
                                 doc="HDA Lidar mosaic: up to this many x this many scans per cycle, offset by "
                                     "fractions of a beam, where one scan's beams are sparser than the map cells")

@@ -60,6 +60,7 @@ comes back) for the run log.
 """
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field, replace
 from typing import Callable
@@ -76,6 +77,10 @@ from .geometry import quat_to_matrix
 CAMERA_KINDS = ("optical", "thermal")
 # map slot of the DEM-fix bias (a pseudo-landmark: 3 states, never observed by a sensor track)
 DEM_BIAS_ID = -7
+# map slot of the landing site held relative to the terrain (:meth:`TerrainRelativeNavigator.anchor_site`)
+SITE_ID = -8
+# slots that are filter states but no terrain feature: never pruned, never a ground reference
+PSEUDO_LANDMARK_IDS = (DEM_BIAS_ID, SITE_ID)
 
 
 @dataclass(frozen=True)
@@ -262,7 +267,7 @@ class NavEstimate:
 
 
 def estimate_of(state: E.NavState) -> NavEstimate:
-    real = state.landmark_ids != DEM_BIAS_ID
+    real = ~np.isin(state.landmark_ids, PSEUDO_LANDMARK_IDS)
     return NavEstimate(state.t_s, state.position_m.copy(), state.velocity_m_per_s.copy(), state.attitude_wxyz.copy(),
                        state.accel_bias_m_per_s2.copy(), state.gyro_bias_rad_per_s.copy(), state.robot_covariance,
                        state.landmarks_m[real].copy(), state.landmark_ids[real].copy())
@@ -429,12 +434,64 @@ class TerrainRelativeNavigator:
 
     def _prune(self, t_s: float) -> None:
         st = self.state
-        slot = st.landmark_index([DEM_BIAS_ID])[0]
-        if slot >= 0:     # the DEM-fix bias is no sensor track: it never times out
+        slots = st.landmark_index(list(PSEUDO_LANDMARK_IDS))
+        slots = slots[slots >= 0]
+        if len(slots):     # the DEM-fix bias and the site are no sensor tracks: they never time out
             seen = st.landmark_last_seen_s.copy()
-            seen[slot] = t_s
+            seen[slots] = t_s
             st = replace(st, landmark_last_seen_s=seen)
         self.state, lost = E.prune_landmarks(st, t_s, self.config.filter.landmark_timeout_s)
+
+    # -- the landing site, held relative to the terrain ----------------------------------------
+    def anchor_site(self, t_s: float, site_m, placement_sigma_m: float = 0.0) -> None:
+        """Hold ``site_m`` (scene frame) as the terrain point that the HDA map put there at ``t_s``.
+
+        The HDA grids the Lidar cloud with the navigation pose, so a site chosen on its map lies
+        truly at ``site_m`` less the navigation error of that moment: the site's error *is* the
+        pose error at ``t_s``. It enters the map as a pseudo-landmark ``s = p + R (R^T (site - p))``
+        with the Jacobians of :func:`models.landmark_from_sensor_point`, fully correlated with the
+        pose. A later update that corrects the position with absolute information (a DEM fix, a
+        map fix) then moves the site by the same amount, and a lander flying to :meth:`site_m`
+        still lands on the ground the map judged safe. Drift after ``t_s`` is not shared, rightly:
+        it moves the lander, not the terrain. ``placement_sigma_m``: the site's own placement noise
+        on the map (a cell's size / sqrt(12)). Replaces the previous site.
+        """
+        site = np.asarray(site_m, dtype=float).reshape(-1)
+        if site.shape != (3,) or not np.all(np.isfinite(site)):
+            raise ValueError(f"anchor_site: site_m must be a finite (x, y, z) scene point, got {site_m!r}")
+        sig = float(placement_sigma_m)
+        if not (math.isfinite(sig) and sig >= 0.0):
+            raise ValueError(f"anchor_site: placement_sigma_m must be finite and >= 0, got {placement_sigma_m!r}")
+        if not math.isfinite(float(t_s)):
+            raise ValueError(f"anchor_site: t_s must be finite, got {t_s!r}")
+        self._advance_to(float(t_s))
+        st = self.state
+        if st.landmark_index([SITE_ID])[0] >= 0:
+            st = E.remove_landmarks(st, [SITE_ID])
+        Rsb = st.R_scene_body
+        p, G_R, G_w = M.landmark_from_sensor_point(st.position_m, Rsb, np.eye(4), Rsb.T @ (site - st.position_m))
+        self.state = E.add_landmarks(st, [SITE_ID], p[None], G_R[None], G_w[None], (sig * sig * np.eye(3))[None],
+                                     float(t_s))
+
+    def site_m(self) -> np.ndarray | None:
+        """The anchored site's current estimate (scene frame), or None when none is anchored."""
+        st = self.state
+        slot = int(st.landmark_index([SITE_ID])[0])
+        return None if slot < 0 else st.landmarks_m[slot].copy()
+
+    def site_relative_covariance(self) -> np.ndarray | None:
+        """3x3 covariance of (site - position): how well the lander knows where it is over the site."""
+        st = self.state
+        slot = int(st.landmark_index([SITE_ID])[0])
+        if slot < 0:
+            return None
+        i = np.r_[M.P_SL.start:M.P_SL.stop, E.ROBOT_DIM + 3 * slot + np.arange(3)]
+        J = np.hstack([-np.eye(3), np.eye(3)])
+        return J @ st.covariance[np.ix_(i, i)] @ J.T
+
+    def release_site(self) -> None:
+        """Forget the anchored site (the loop then flies its target as a fixed scene point)."""
+        self.state = E.remove_landmarks(self.state, [SITE_ID])
 
     # -- IMU ---------------------------------------------------------------------------------
     def imu(self, t_s: float, specific_force_body_m_per_s2, angular_rate_body_rad_per_s) -> None:
@@ -819,7 +876,7 @@ class TerrainRelativeNavigator:
                 self._event(t_s, "dropout", lid.name + ".altimeter", "no ground reference (empty map)")
                 return None
             dist = np.linalg.norm(st.landmarks_m[:, :2] - foot[:2], axis=1)
-            dist[st.landmark_ids == DEM_BIAS_ID] = np.inf
+            dist[np.isin(st.landmark_ids, PSEUDO_LANDMARK_IDS)] = np.inf
             near = np.flatnonzero(dist < max(self.config.altimeter_radius_m, 0.1 * range_m))
             if len(near) < 3:
                 self._event(t_s, "dropout", lid.name + ".altimeter", f"{len(near)} landmarks near the footprint")

@@ -31,7 +31,9 @@ Three more views of the fused map separate what limits it:
   estimate reads p, and then truly stands at p minus that error; so this view asks whether the
   map, used as it is flown, flags the cells whose true landing point is unsafe. It equals the
   navigation-frame view when the navigation error changes little between the map and the
-  touchdown, and the as-placed view when the touchdown error is zero.
+  touchdown, and the as-placed view when the touchdown error is zero. With a terrain-anchored
+  site (``[hda] anchor_site``) the lander flies to p plus the site's move since the map
+  (``site_shift_x_m``/``_y_m``), so the truth is moved by the touchdown error less that move.
 
 With a star tracker (``[sensors.star_tracker]``, on in the default scenes since session 9) the
 attitude error is arcseconds and ``lidar_assessed_placement_corrected`` (the Lidar cells with
@@ -188,6 +190,28 @@ def nav_error_fn(run_dir: Path):
     return lambda ts: np.array([np.interp(ts, t, e[:, 0]), np.interp(ts, t, e[:, 1])])
 
 
+def site_shift_fn(run_dir: Path):
+    """t_s -> how far the terrain-anchored site had moved with the navigation's corrections by then
+    (``site_shift_x_m``/``_y_m`` of trajectory.csv; zeros for runs without them, whose target
+    was a fixed scene point)."""
+    path = run_dir / "trajectory.csv"
+    zero = lambda ts: np.zeros(2)  # noqa: E731
+    if not path.exists():
+        return zero
+    import csv
+
+    with path.open(newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    try:
+        t = np.array([float(r["t_s"]) for r in rows])
+        d = np.array([[float(r["site_shift_x_m"]), float(r["site_shift_y_m"])] for r in rows])
+    except (KeyError, ValueError):
+        return zero
+    if len(t) == 0:
+        return zero
+    return lambda ts: np.array([np.interp(ts, t, d[:, 0]), np.interp(ts, t, d[:, 1])])
+
+
 def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 1e9)) -> dict:
     rows: dict[str, list[dict]] = {name: [] for name in SENSOR_MAPS}
     views: dict[str, list[dict]] = {"final_cycle": [], "lidar_assessed": [], "placement_corrected": [],
@@ -196,6 +220,7 @@ def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 
     for run in map(Path, run_dirs):
         alts = _altitudes(run)
         nav_error = nav_error_fn(run)
+        site_shift = site_shift_fn(run)
         paths = sorted((run / "hazard").glob("hda_*.npz"))
         for k, path in enumerate(paths):
             with np.load(path) as f:
@@ -211,7 +236,10 @@ def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 
                 if name == "fused" and k == len(paths) - 1:
                     views["final_cycle"].append(sc)
             err = nav_error(float(np.asarray(npz.get("t_s", math.nan)))) if nav_error else None
-            err_td = nav_error(math.inf) if nav_error else None
+            t_map = float(np.asarray(npz.get("t_s", math.nan)))
+            # the touchdown error less how far the anchored site moved since this map: a lander
+            # flying to a terrain-anchored site carries the map's cells along with that move
+            err_td = nav_error(math.inf) - (site_shift(math.inf) - site_shift(t_map)) if nav_error else None
             reg = registration_shift_cells(npz)
             for view, kw in (("lidar_assessed", {"lidar_assessed": True}),
                              ("placement_corrected", {"nav_error_xy_m": err}),

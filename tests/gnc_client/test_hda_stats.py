@@ -85,6 +85,31 @@ def test_views_final_cycle_lidar_cells_and_navigation_placement(tmp_path):
     assert v["lidar_assessed"]["cycles"] == 2
 
 
+@pytest.mark.parametrize("anchored", [True, False])
+def test_as_flown_view_carries_the_map_with_an_anchored_site(tmp_path, anchored):
+    """A map made 2 m east of the truth; a fix then takes the error out before touchdown. A site
+    held relative to the terrain moved 2 m west with that fix, so the lander lands on the ground
+    the map judged (all 4 hazard cells flagged as flown); a site flown as a fixed scene point
+    lands 2 m off it, and the as-flown view scores the map as placed (2 of 4)."""
+    run = tmp_path / "run"
+    (run / "hazard").mkdir(parents=True)
+    safety = np.full((10, 10), 0.9)
+    safety[0, 2:6] = 0.2
+    truth = np.zeros((10, 10), np.uint8)
+    truth[0, :4] = 1
+    np.savez(run / "hazard" / "hda_000.npz", safety=safety, safety_valid=np.ones((10, 10), bool), truth_hazard=truth,
+             cell_m=np.asarray(1.0), origin_m=np.array([0.0, 0.0]), chosen_target_m=np.array([5.0, 5.0, 0.0]),
+             t_s=np.asarray(10.0), lidar_valid=np.ones((10, 10), bool), safety_lidar=safety)
+    shift = -2.0 if anchored else 0.0
+    (run / "trajectory.csv").write_text(
+        "t_s,x_m,y_m,est_x_m,est_y_m,site_shift_x_m,site_shift_y_m\n"
+        f"0.0,0,0,2.0,0,0,0\n10.0,0,0,2.0,0,0,0\n20.0,0,0,0.0,0,{shift},0\n")
+    v = hda_statistics([run], radius_m=50.0)["views"]
+    assert v["lidar_assessed"]["detection_rate"] == 0.5
+    assert v["lidar_assessed_placement_corrected"]["detection_rate"] == 1.0
+    assert v["lidar_assessed_as_flown"]["detection_rate"] == (1.0 if anchored else 0.5)
+
+
 def test_registration_needs_slopes_and_enough_cells():
     from gnc_client.report.hda_stats import registration_shift_cells
 

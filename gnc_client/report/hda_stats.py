@@ -171,8 +171,9 @@ def _altitudes(run_dir: Path) -> list[float]:
     return out
 
 
-def nav_error_fn(run_dir: Path):
-    """t_s -> horizontal navigation error (estimate - truth) from trajectory.csv, or None."""
+def _xy_series(run_dir: Path, x_of, y_of):
+    """t_s -> (x_of(row), y_of(row)) interpolated over trajectory.csv, or None when the file or a
+    column is missing or empty."""
     path = run_dir / "trajectory.csv"
     if not path.exists():
         return None
@@ -182,34 +183,26 @@ def nav_error_fn(run_dir: Path):
         rows = list(csv.DictReader(f))
     try:
         t = np.array([float(r["t_s"]) for r in rows])
-        e = np.array([[float(r["est_x_m"]) - float(r["x_m"]), float(r["est_y_m"]) - float(r["y_m"])] for r in rows])
+        xy = np.array([[x_of(r), y_of(r)] for r in rows])
     except (KeyError, ValueError):
         return None
     if len(t) == 0:
         return None
-    return lambda ts: np.array([np.interp(ts, t, e[:, 0]), np.interp(ts, t, e[:, 1])])
+    return lambda ts: np.array([np.interp(ts, t, xy[:, 0]), np.interp(ts, t, xy[:, 1])])
+
+
+def nav_error_fn(run_dir: Path):
+    """t_s -> horizontal navigation error (estimate - truth) from trajectory.csv, or None."""
+    return _xy_series(run_dir, lambda r: float(r["est_x_m"]) - float(r["x_m"]),
+                      lambda r: float(r["est_y_m"]) - float(r["y_m"]))
 
 
 def site_shift_fn(run_dir: Path):
     """t_s -> how far the terrain-anchored site had moved with the navigation's corrections by then
     (``site_shift_x_m``/``_y_m`` of trajectory.csv; zeros for runs without them, whose target
     was a fixed scene point)."""
-    path = run_dir / "trajectory.csv"
-    zero = lambda ts: np.zeros(2)  # noqa: E731
-    if not path.exists():
-        return zero
-    import csv
-
-    with path.open(newline="", encoding="utf-8") as f:
-        rows = list(csv.DictReader(f))
-    try:
-        t = np.array([float(r["t_s"]) for r in rows])
-        d = np.array([[float(r["site_shift_x_m"]), float(r["site_shift_y_m"])] for r in rows])
-    except (KeyError, ValueError):
-        return zero
-    if len(t) == 0:
-        return zero
-    return lambda ts: np.array([np.interp(ts, t, d[:, 0]), np.interp(ts, t, d[:, 1])])
+    fn = _xy_series(run_dir, lambda r: float(r["site_shift_x_m"]), lambda r: float(r["site_shift_y_m"]))
+    return fn if fn is not None else (lambda ts: np.zeros(2))
 
 
 def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 1e9)) -> dict:

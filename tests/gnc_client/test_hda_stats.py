@@ -27,6 +27,18 @@ def synthetic_cycle(path, chosen=(5.0, 5.0)):
              safety_lidar=lidar, lidar_valid=lidar_valid)
 
 
+def misplaced_cycle(path):
+    """A cycle at t = 10 s whose map was made 2 m east of the truth (navigation error +2 m in x):
+    the map's flags on row 0, columns 2..5 sit on truth cells 0..3."""
+    safety = np.full((10, 10), 0.9)
+    safety[0, 2:6] = 0.2
+    truth = np.zeros((10, 10), np.uint8)
+    truth[0, :4] = 1
+    np.savez(path, safety=safety, safety_valid=np.ones((10, 10), bool), truth_hazard=truth,
+             cell_m=np.asarray(1.0), origin_m=np.array([0.0, 0.0]), chosen_target_m=np.array([5.0, 5.0, 0.0]),
+             t_s=np.asarray(10.0), lidar_valid=np.ones((10, 10), bool), safety_lidar=safety)
+
+
 def test_counts_and_rates(tmp_path):
     run = tmp_path / "run"
     (run / "hazard").mkdir(parents=True)
@@ -62,13 +74,7 @@ def test_views_final_cycle_lidar_cells_and_navigation_placement(tmp_path):
     synthetic_cycle(run / "hazard" / "hda_000.npz")
     # second cycle: the map was made 2 m east of the truth (navigation error +2 m in x), so the
     # map's flags on row 0, columns 2..5 sit on truth cells 0..3
-    safety = np.full((10, 10), 0.9)
-    safety[0, 2:6] = 0.2
-    truth = np.zeros((10, 10), np.uint8)
-    truth[0, :4] = 1
-    np.savez(run / "hazard" / "hda_001.npz", safety=safety, safety_valid=np.ones((10, 10), bool), truth_hazard=truth,
-             cell_m=np.asarray(1.0), origin_m=np.array([0.0, 0.0]), chosen_target_m=np.array([5.0, 5.0, 0.0]),
-             t_s=np.asarray(10.0), lidar_valid=np.ones((10, 10), bool), safety_lidar=safety)
+    misplaced_cycle(run / "hazard" / "hda_001.npz")
     (run / "trajectory.csv").write_text("t_s,x_m,y_m,est_x_m,est_y_m\n0.0,0,0,2.0,0\n20.0,0,0,2.0,0\n")
     st = hda_statistics([run], radius_m=50.0)
     v = st["views"]
@@ -93,13 +99,7 @@ def test_as_flown_view_carries_the_map_with_an_anchored_site(tmp_path, anchored)
     lands 2 m off it, and the as-flown view scores the map as placed (2 of 4)."""
     run = tmp_path / "run"
     (run / "hazard").mkdir(parents=True)
-    safety = np.full((10, 10), 0.9)
-    safety[0, 2:6] = 0.2
-    truth = np.zeros((10, 10), np.uint8)
-    truth[0, :4] = 1
-    np.savez(run / "hazard" / "hda_000.npz", safety=safety, safety_valid=np.ones((10, 10), bool), truth_hazard=truth,
-             cell_m=np.asarray(1.0), origin_m=np.array([0.0, 0.0]), chosen_target_m=np.array([5.0, 5.0, 0.0]),
-             t_s=np.asarray(10.0), lidar_valid=np.ones((10, 10), bool), safety_lidar=safety)
+    misplaced_cycle(run / "hazard" / "hda_000.npz")
     shift = -2.0 if anchored else 0.0
     (run / "trajectory.csv").write_text(
         "t_s,x_m,y_m,est_x_m,est_y_m,site_shift_x_m,site_shift_y_m\n"

@@ -117,6 +117,8 @@ def campaign_statistics(records: list[dict], landing_radius_m: float) -> dict:
     fuel = np.array([r["fuel_used_kg"] for r in records if r.get("fuel_used_kg") is not None], float)
     nav = np.array([r["nav_position_error_at_touchdown_m"] for r in records
                     if r.get("nav_position_error_at_touchdown_m") is not None], float)
+    ground = np.array([r["touchdown_from_chosen_ground_m"] for r in records
+                       if r.get("touchdown_from_chosen_ground_m") is not None], float)
 
     def pct(a, q):
         return float(np.percentile(a, q)) if a.size else None
@@ -138,6 +140,9 @@ def campaign_statistics(records: list[dict], landing_radius_m: float) -> dict:
         "cep_m": pct(errs, 50),
         "fuel_used_kg": {"mean": float(fuel.mean()) if fuel.size else None, "p90": pct(fuel, 90)},
         "nav_position_error_at_touchdown_m": {"p50": pct(nav, 50), "max": float(nav.max()) if nav.size else None},
+        # the true touchdown against the true ground the last HDA map chose (runs with a choice)
+        "touchdown_from_chosen_ground_m": {"runs": int(ground.size), "p50": pct(ground, 50), "p90": pct(ground, 90),
+                                           "max": float(ground.max()) if ground.size else None},
         "failures": reasons,
     }
 

@@ -169,6 +169,7 @@ class LoopState:
     block_wall_s: dict = field(default_factory=dict)
     # how far the terrain-anchored site has moved with the navigation's corrections (not retargets)
     site_shift_m: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    chosen_ground_xy_m: np.ndarray | None = None   # truth: where the last chosen site truly lies
 
 
 class _Timer:
@@ -492,16 +493,20 @@ class LandingSimulation:
                        score=decision.score, goodness=decision.goodness)
             st.target_m = new
             st.retargets += 1
-            self._anchor_site(decision.reason)
+            self._site_chosen(decision.reason)
             if not pre_loop:
                 self._plan(reason="retarget")
         elif (decision.safe_site_known and math.isfinite(decision.current_score) and decision.current_score > 0
-              and self.nav.site_m() is None):
-            self._anchor_site(decision.reason)   # the current target, judged safe on this map
+              and st.chosen_ground_xy_m is None):
+            self._site_chosen(decision.reason)   # the current target, judged safe on this map
 
-    def _anchor_site(self, reason: str) -> None:
-        """Hold the target relative to the terrain from now on (``[hda] anchor_site``)."""
+    def _site_chosen(self, reason: str) -> None:
+        """The target is now a site this cycle's map judged safe: note the true ground it names (for
+        scoring only: the map is placed with the estimate, so that is the target less the
+        navigation error now), and hold it relative to the terrain (``[hda] anchor_site``)."""
         st = self.state
+        err_xy = self.nav.estimate().position_m[:2] - st.truth.position_m[:2]
+        st.chosen_ground_xy_m = st.target_m[:2] - err_xy
         if not self.scene.hda.anchor_site:
             return
         sigma = self.scene.hda.map_cell_m / math.sqrt(12.0)
@@ -837,6 +842,11 @@ class LandingSimulation:
             landed=bool(st.landed), touchdown_position_m=t.position_m.tolist(), touchdown_velocity_m_per_s=v.tolist(),
             landing_error_m=float(np.hypot(*(t.position_m[:2] - st.target_m[:2]))),
             distance_to_nominal_m=float(np.hypot(*(t.position_m[:2] - self.nominal_target_m[:2]))),
+            # how far from the ground the last HDA map chose the lander truly came down (None: no
+            # map judged a site safe); landing_error_m is from the target as the lander estimates it
+            touchdown_from_chosen_ground_m=(None if st.chosen_ground_xy_m is None else
+                                            float(np.hypot(*(t.position_m[:2] - st.chosen_ground_xy_m)))),
+            site_shift_m=st.site_shift_m.tolist(),
             fuel_used_kg=float(self.vehicle.wet_mass_kg - t.mass_kg),
             nav_position_error_at_touchdown_m=float(np.linalg.norm(est.position_m - t.position_m)),
             nav_velocity_error_at_touchdown_m_per_s=float(np.linalg.norm(est.velocity_m_per_s - v)),

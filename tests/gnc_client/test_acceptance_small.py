@@ -51,3 +51,4 @@ def test_hazard_at_target_retargets_and_lands_safely(tmp_path):
     miss_m = float(np.hypot(*(td - true_site)))
     fixed_point_miss_m = float(np.hypot(*(err[-1] - err_then)))
     assert miss_m < 2.0, (miss_m, fixed_point_miss_m)
+    assert summary["touchdown_from_chosen_ground_m"] == pytest.approx(miss_m, abs=0.05)

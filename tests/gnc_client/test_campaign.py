@@ -51,9 +51,12 @@ def test_torn_last_line_is_ignored_and_the_next_record_starts_clean(tmp_path):
 
 def test_statistics_against_hand_computed_values():
     recs = [{"run": i, "success": e <= 50, "landed": True, "landing_error_m": e, "fuel_used_kg": 10.0 + i,
-             "nav_position_error_at_touchdown_m": 1.0} for i, e in enumerate([5.0, 10.0, 20.0, 60.0])]
+             "nav_position_error_at_touchdown_m": 1.0, "touchdown_from_chosen_ground_m": g}
+            for i, (e, g) in enumerate([(5.0, 0.5), (10.0, None), (20.0, 1.5), (60.0, 0.3)])]
     recs.append({"run": 4, "success": False, "landed": False, "failure_reason": "crashed: boom"})
     st = campaign_statistics(recs, 50.0)
+    ground = st["touchdown_from_chosen_ground_m"]     # only the runs where a map chose a site
+    assert ground["runs"] == 3 and ground["p50"] == pytest.approx(0.5) and ground["max"] == 1.5
     assert st["runs"] == 5 and st["successes"] == 3 and st["success_rate"] == pytest.approx(0.6)
     assert st["cep_m"] == pytest.approx(np.median([5.0, 10.0, 20.0, 60.0]))
     assert st["failures"]["crashed"] == 1

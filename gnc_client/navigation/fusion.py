@@ -53,6 +53,13 @@ and feeds it from
   the attitude at 0.1-0.25 deg (a landmark map that turns with the lander fits the images as
   well), and that error times the slant range misplaces every Lidar point.
 
+Two map slots are filter states but no terrain feature (``PSEUDO_LANDMARK_IDS``: never pruned,
+never a ground reference for the altimeter, left out of :class:`NavEstimate`): the DEM-fix bias,
+and the landing site that the HDA chose (:meth:`anchor_site`). The site enters as a point fixed
+to the pose of the map that chose it, so absolute corrections after the map move it with the
+lander, and the lander lands on the ground the map judged, not on the scene point the map's
+misplacement gave it.
+
 Dropouts (a dark frame with no features, a missing frame, a non-finite sample, a silent sensor)
 never raise: the filter goes on with what is left and :attr:`events` receives
 ``{"t_s", "kind": "dropout", "sensor", "reason"}`` dicts (``"recovered"`` when a silent sensor
@@ -475,9 +482,15 @@ class TerrainRelativeNavigator:
 
     def site_m(self) -> np.ndarray | None:
         """The anchored site's current estimate (scene frame), or None when none is anchored."""
-        st = self.state
+        # Read without applying the buffered IMU samples: prediction never moves a landmark, and
+        # the loop asks every tick, which would otherwise break up the batched covariance update.
+        st = self._state
         slot = int(st.landmark_index([SITE_ID])[0])
         return None if slot < 0 else st.landmarks_m[slot].copy()
+
+    def _map_cap(self) -> int:
+        """The landmark cap in slots: the anchored site takes none of the terrain features' room."""
+        return self.config.filter.max_landmarks + int(self._state.landmark_index([SITE_ID])[0] >= 0)
 
     def site_relative_covariance(self) -> np.ndarray | None:
         """3x3 covariance of (site - position): how well the lander knows where it is over the site."""
@@ -670,7 +683,7 @@ class TerrainRelativeNavigator:
         ready = np.flatnonzero(np.isfinite(rng))
         if len(ready) == 0:
             return
-        n_free = min(E.free_slots(self.state, cfg.filter.max_landmarks), cfg.max_new_landmarks_per_frame)
+        n_free = min(E.free_slots(self.state, self._map_cap()), cfg.max_new_landmarks_per_frame)
         pick = ready[_spread(uv[ready], -sigma_r[ready] / rng[ready], n_free, K.width_px, K.height_px,
                              cfg.new_landmark_grid)]
         if len(pick) == 0:
@@ -832,7 +845,7 @@ class TerrainRelativeNavigator:
                                            None if nrm is None else nrm[mapped])
         self.reports.append(rep)
         new = np.flatnonzero(~mapped & init)
-        n_free = min(E.free_slots(self.state, self.config.filter.max_landmarks), self.config.max_new_landmarks_per_frame)
+        n_free = min(E.free_slots(self.state, self._map_cap()), self.config.max_new_landmarks_per_frame)
         if len(new) and n_free:
             # spread in beam-angle space, nearest first
             uvn = np.stack([y[new, 0] / y[new, 2], y[new, 1] / y[new, 2]], 1)

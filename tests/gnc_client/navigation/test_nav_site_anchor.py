@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gnc_client.navigation import ekf_slam as E
 from gnc_client.navigation import fusion as FU
 from gnc_client.navigation.geometry import quat_to_matrix, so3_log
 
@@ -101,6 +102,9 @@ def test_the_site_is_no_terrain_feature_and_outlives_the_track_timeout():
     t = _fly(nav, traj, 0.0, 3.0 * nav.config.filter.landmark_timeout_s)
     nav._prune(t)
     assert nav.site_m() is not None
+    # it takes none of the terrain features' room under the landmark cap
+    cap = nav.config.filter.max_landmarks
+    assert E.free_slots(nav.state, nav._map_cap()) == cap - int(np.sum(nav.state.landmark_ids != FU.SITE_ID))
     # a new site replaces the old one: one slot
     nav.anchor_site(t, traj.position(t) + np.array([5.0, 0.0, -590.0]))
     assert int(np.sum(nav.state.landmark_ids == FU.SITE_ID)) == 1

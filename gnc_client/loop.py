@@ -12,6 +12,8 @@
                      over the sockets at the TRUE sensor poses, at their rates
         HDA          at its rate, inside its altitude window, from sensor data
         retarget     hysteresis in the HDA; a new target triggers a re-plan
+        site         a site a map judged safe is held relative to the terrain in the
+                     filter ([hda] anchor_site); the target follows its estimate
         re-plan      at the guidance period, from the navigation estimate
         stop         at touchdown or failure (crash, fuel, lost navigation, time)
 

@@ -125,3 +125,22 @@ def test_bad_site_is_refused_by_name(kwargs, match):
     with pytest.raises(ValueError, match=match):
         nav.anchor_site(**args)
     assert nav.site_m() is None
+
+
+def test_the_site_leaves_the_lander_estimate_alone():
+    """The site is never observed, so holding it changes no robot estimate (to rounding)."""
+    traj = S.Trajectory()
+    navs = [S.make_navigator(traj, np.random.default_rng(9))[0] for _ in range(2)]
+    t = [_fly(nav, traj, 0.0, 1.0) for nav in navs][0]
+    navs[0].anchor_site(t, traj.position(t) + np.array([30.0, -10.0, -600.0]), placement_sigma_m=0.15)
+    fixes = np.random.default_rng(10)
+    for _ in range(8):
+        xy = traj.position(t + 0.5)[:2] + fixes.normal(scale=1.0, size=2)
+        for nav in navs:
+            _fly(nav, traj, t, t + 0.5)
+            nav.position_fix(t + 0.5, xy, np.eye(2))
+        t += 0.5
+    a, b = (nav.estimate() for nav in navs)
+    np.testing.assert_allclose(a.position_m, b.position_m, atol=1e-6)
+    np.testing.assert_allclose(a.velocity_m_per_s, b.velocity_m_per_s, atol=1e-8)
+    np.testing.assert_allclose(a.covariance, b.covariance, rtol=1e-6, atol=1e-10)

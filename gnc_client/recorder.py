@@ -10,8 +10,8 @@ crash still leaves what happened up to it):
     (columns in :data:`TRAJECTORY_COLUMNS`).
 ``events.jsonl``
     one JSON object per line: ``{"t_s", "kind", ...}`` for phases, plans,
-    re-plans, retargets (with reasons), HDA cycles, sensor dropouts, deadline
-    misses, failures.
+    re-plans, retargets (with reasons), site anchors, HDA cycles, sensor
+    dropouts, deadline misses, failures.
 ``hazard/hda_NNN.npz``
     each HDA cycle's maps (``slope_rad``, ``roughness_m``, ``rock_density``,
     ``safety``, ``reachability``, ``science``, ``goodness``, ``elevation_m``)
@@ -37,7 +37,8 @@ from typing import Any
 import numpy as np
 
 SUMMARY_KEYS = (
-    "landed", "success", "landing_error_m", "distance_to_nominal_m", "touchdown_position_m",
+    "landed", "success", "landing_error_m", "distance_to_nominal_m", "touchdown_from_chosen_ground_m",
+    "touchdown_position_m",
     "touchdown_velocity_m_per_s", "touchdown_slope_deg", "touchdown_on_hazard", "fuel_used_kg",
     "nav_position_error_at_touchdown_m", "nav_velocity_error_at_touchdown_m_per_s", "retargets",
     "sim_time_s", "wall_time_s", "seed", "scene", "versions", "failure_reason", "target_m",

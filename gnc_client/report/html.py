@@ -10,10 +10,11 @@ from typing import Any
 from ..recorder import SUMMARY_KEYS
 
 #: Event kinds always listed in full; others (HDA cycles, navigation chatter) are capped.
-KEY_EVENTS = ("phase", "plan", "retarget", "dropout", "recovered", "failure", "warning", "deadline_miss")
+KEY_EVENTS = ("phase", "plan", "retarget", "site_anchor", "dropout", "recovered", "failure", "warning", "deadline_miss")
 MAX_OTHER_EVENTS = 300
 MAX_KEY_EVENTS = 2000      # a sensor flapping for a whole run should not make a 10 MB page
-_KIND_CLASS = {"phase": "ev-phase", "plan": "ev-plan", "retarget": "ev-retarget", "dropout": "ev-dropout",
+_KIND_CLASS = {"phase": "ev-phase", "plan": "ev-plan", "retarget": "ev-retarget", "site_anchor": "ev-retarget",
+               "dropout": "ev-dropout",
                "recovered": "ev-plan", "failure": "ev-failure", "warning": "ev-dropout", "deadline_miss": "ev-dropout",
                "hda": "ev-hda"}
 

@@ -228,8 +228,8 @@ def hda_statistics(run_dirs, radius_m: float = 50.0, bands_m=(0, 100, 300, 600, 
                 rows[name].append(sc)
                 if name == "fused" and k == len(paths) - 1:
                     views["final_cycle"].append(sc)
-            err = nav_error(float(np.asarray(npz.get("t_s", math.nan)))) if nav_error else None
             t_map = float(np.asarray(npz.get("t_s", math.nan)))
+            err = nav_error(t_map) if nav_error else None
             # the touchdown error less how far the anchored site moved since this map: a lander
             # flying to a terrain-anchored site carries the map's cells along with that move
             err_td = nav_error(math.inf) - (site_shift(math.inf) - site_shift(t_map)) if nav_error else None

@@ -303,8 +303,9 @@ class LandingSimulation:
         ini = self.scene.initial_state
         span = float(np.max(np.abs(np.asarray(ini.position_m[:2]) - self.nominal_target_m[:2])))
         spacing = nav.orbital_map_spacing_m
-        # The camera looks ahead and down from high gate: cover well beyond the ground track.
-        extent = min(max(2.0 * span + 2000.0, 512.0), spacing * 1024)
+        # The camera looks ahead and down from high gate: cover well beyond the ground track (up to
+        # 2048 posts: a 2 m product still reaches the approach gate 1.2 km out)
+        extent = min(max(2.0 * span + 2000.0, 512.0), spacing * 2048)
         lo, hi = np.asarray(self.meta["extent_m"][:2], float), np.asarray(self.meta["extent_m"][2:], float)
         extent = min(extent, float(np.min(hi - lo)) - 4.0 * spacing)
         half = 0.5 * extent

@@ -21,7 +21,8 @@ from .navigation import ekf_slam as E
 from .navigation import features as FT
 from .navigation import models as M
 from .navigation.dem_match import DemGrid
-from .navigation.fusion import CameraMount, LidarMount, NavigatorConfig, TerrainRelativeNavigator
+from .navigation.fusion import (CameraMount, LidarMount, NavigatorConfig, TerrainRelativeNavigator,
+                                dem_fix_config_for)
 
 
 def effective_gravity_fn(gravity: GravityModel):
@@ -115,6 +116,7 @@ class NavigationBlock:
         corr_cells = float(extras.get("dem_error_correlation_cells", 4.0))
         # Lidar clouds registered on the DEM give absolute 3-D fixes (they replace the boresight altimeter)
         if self.use_dem_fix:
+            self.navigator.config = dem_fix_config_for(self.navigator.config, sigma)
             self.navigator.dem = DemGrid(np.asarray(prior.dem_m, float), float(prior.origin_m[0]) + 0.5 * s,
                                          float(prior.origin_m[1]) + 0.5 * s, s, sigma, max(corr_cells, 1.0) * s)
         self.navigator.terrain_height_fn = self.prior_dem

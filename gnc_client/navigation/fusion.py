@@ -248,6 +248,35 @@ class NavigatorConfig:
     dem_fix_min_extent_cells: float = 16.0
 
 
+#: the prior DEM's height sigma for which the DEM-fix floors of :class:`NavigatorConfig` were measured
+#: (the shipped scenes' 4 m-post stereo DEM, 1 m sigma correlated over 16 m)
+DEM_FIX_FLOORS_REFERENCE_SIGMA_M = 1.0
+
+
+def dem_fix_config_for(config: NavigatorConfig, dem_sigma_m: float) -> NavigatorConfig:
+    """``config`` with the DEM-fix floors scaled to a prior DEM of height sigma ``dem_sigma_m``.
+
+    The floors and white parts were measured against the 1 m-sigma DEM. A DEM of finer posts has
+    both a smaller height error and a shorter error correlation (the orbital product's sigma and
+    correlation length both scale with its post spacing), so the registration's along-axis error
+    falls at least in proportion to the sigma; the height floor's smoothing bias does too. Scaling
+    linearly with the sigma keeps the measured floors where they were measured and is conservative
+    for a finer DEM. The tilt floor is left alone (a DEM tilt over a few hundred metres also comes
+    from the attitude). A reference-sigma DEM gives ``config`` itself.
+    """
+    s = float(dem_sigma_m)
+    if not (math.isfinite(s) and s > 0):
+        raise ValueError(f"dem_fix_config_for: dem_sigma_m must be finite and > 0, got {dem_sigma_m!r}")
+    k = s / DEM_FIX_FLOORS_REFERENCE_SIGMA_M
+    if k == 1.0:
+        return config
+    return replace(config, dem_fix_floor_xy_m=config.dem_fix_floor_xy_m * k,
+                   dem_fix_floor_z_m=config.dem_fix_floor_z_m * k,
+                   dem_fix_white_xy_m=config.dem_fix_white_xy_m * k,
+                   dem_fix_white_z_m=config.dem_fix_white_z_m * k,
+                   dem_fix_bootstrap_floor_xy_m=config.dem_fix_bootstrap_floor_xy_m * k)
+
+
 @dataclass(frozen=True)
 class NavEstimate:
     t_s: float

@@ -258,11 +258,16 @@ def dem_fix_config_for(config: NavigatorConfig, dem_sigma_m: float) -> Navigator
 
     The floors and white parts were measured against the 1 m-sigma DEM. A DEM of finer posts has
     both a smaller height error and a shorter error correlation (the orbital product's sigma and
-    correlation length both scale with its post spacing), so the registration's along-axis error
-    falls at least in proportion to the sigma; the height floor's smoothing bias does too. Scaling
-    linearly with the sigma keeps the measured floors where they were measured and is conservative
-    for a finer DEM. The tilt floor is left alone (a DEM tilt over a few hundred metres also comes
-    from the attitude). A reference-sigma DEM gives ``config`` itself.
+    correlation length both scale with its post spacing), and the height floor's smoothing bias
+    shrinks with the posts too, so the floors are scaled linearly with the sigma. That is a model,
+    checked where it is used: on the default scene with 2 m posts (0.5 m sigma) the position
+    error stays under its sigma (rms error/sigma 0.2-0.9 per axis and altitude band, NEES in its
+    band 88-90 % of the flight on the first seeds, session 14). On a synthetic canyon with almost
+    no relief along its axis (tests' ``_weak_axis_canyon``) the along-axis fix error fell only from
+    6.9 to 4.8 m rms between 4 m and 2 m posts (1.3 m at 1 m posts): where the terrain itself
+    carries no along-axis information a finer DEM buys less. The tilt floor is left alone (a DEM
+    tilt over a few hundred metres also comes from the attitude). A reference-sigma DEM gives
+    ``config`` itself.
     """
     s = float(dem_sigma_m)
     if not (math.isfinite(s) and s > 0):

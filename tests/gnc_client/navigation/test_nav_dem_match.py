@@ -315,3 +315,53 @@ def test_the_bootstrap_scale_scales_only_the_bootstrap_share():
     assert FU._scale_bootstrap(plain, 0.5) is plain
     with pytest.raises(ValueError, match="dem_fix_bootstrap_variance_scale"):
         FU._scale_bootstrap(fix, 0.0)
+
+
+def test_dem_fix_floors_follow_the_prior_dems_sigma():
+    """The floors were measured on the 1 m-sigma DEM: that DEM keeps them, a finer one scales them,
+    and the fix-bias covariance the filter then uses is the scaled one."""
+    from gnc_client.navigation import fusion as FU
+    from gnc_client.navigation.dem_match import DemFix
+
+    base = FU.NavigatorConfig()
+    assert FU.dem_fix_config_for(base, FU.DEM_FIX_FLOORS_REFERENCE_SIGMA_M) is base
+    half = FU.dem_fix_config_for(base, 0.5)
+    for name in ("dem_fix_floor_xy_m", "dem_fix_floor_z_m", "dem_fix_white_xy_m", "dem_fix_white_z_m",
+                 "dem_fix_bootstrap_floor_xy_m"):
+        assert getattr(half, name) == pytest.approx(0.5 * getattr(base, name)), name
+    assert half.dem_fix_tilt_floor_rad == base.dem_fix_tilt_floor_rad
+    nav = FU.TerrainRelativeNavigator.__new__(FU.TerrainRelativeNavigator)
+    nav.config = half
+    plain = DemFix(True, np.zeros(3), np.eye(3), np.zeros((3, 3)), 100, 1.0)
+    np.testing.assert_allclose(np.diag(nav._dem_bias_covariance(plain)), [4.0, 4.0, 0.16])   # 2 m, 2 m, 0.4 m
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="dem_sigma_m"):
+            FU.dem_fix_config_for(base, bad)
+
+
+def test_the_navigation_block_scales_the_floors_to_the_prior_map_it_is_given():
+    from types import SimpleNamespace
+
+    import dataclasses
+    from gnc_client.dynamics import GravityModel, TruthState
+    from gnc_client.nav_block import NavigationBlock
+    from scenes.schema import load_scene
+    from scenes.seeding import subsystem_rng
+
+    root = Path(__file__).resolve().parents[3]
+    scene = load_scene(root / "scenes" / "test_small.toml")
+    gravity = GravityModel.from_site(scene.site_frame)
+    truth = TruthState.upright(0.0, np.array([0.0, 0.0, 300.0]), np.zeros(3), scene.lander.wet_mass_kg, thrust_N=0.0)
+    nav = NavigationBlock.create(scene, truth, gravity, {}, {}, subsystem_rng(1, "navigation.init"))
+    before = nav.navigator.config
+    n = 64
+    prior = SimpleNamespace(image=np.zeros((n, n), np.float32), dem_m=np.zeros((n, n), np.float32), spacing_m=2.0,
+                            origin_m=np.array([-64.0, -64.0]), dem_sigma_m=0.5, extras={})
+    nav.attach_prior_map(prior)
+    after = nav.navigator.config
+    assert after.dem_fix_floor_xy_m == pytest.approx(0.5 * before.dem_fix_floor_xy_m)
+    assert nav.navigator.dem.sigma_m == pytest.approx(0.5) and nav.navigator.dem.cell_m == 2.0
+    assert dataclasses.replace(after, dem_fix_floor_xy_m=before.dem_fix_floor_xy_m,
+                               dem_fix_floor_z_m=before.dem_fix_floor_z_m,
+                               dem_fix_white_xy_m=before.dem_fix_white_xy_m, dem_fix_white_z_m=before.dem_fix_white_z_m,
+                               dem_fix_bootstrap_floor_xy_m=before.dem_fix_bootstrap_floor_xy_m) == before

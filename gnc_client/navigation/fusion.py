@@ -260,14 +260,14 @@ def dem_fix_config_for(config: NavigatorConfig, dem_sigma_m: float) -> Navigator
     both a smaller height error and a shorter error correlation (the orbital product's sigma and
     correlation length both scale with its post spacing), and the height floor's smoothing bias
     shrinks with the posts too, so the floors are scaled linearly with the sigma. That is a model,
-    checked where it is used: on the default scene with 2 m posts (0.5 m sigma) the position
-    error stays under its sigma (rms error/sigma 0.2-0.9 per axis and altitude band, NEES in its
-    band 88-90 % of the flight on the first seeds, session 14). On a synthetic canyon with almost
-    no relief along its axis (tests' ``_weak_axis_canyon``) the along-axis fix error fell only from
-    6.9 to 4.8 m rms between 4 m and 2 m posts (1.3 m at 1 m posts): where the terrain itself
-    carries no along-axis information a finer DEM buys less. The tilt floor is left alone (a DEM
-    tilt over a few hundred metres also comes from the attitude). A reference-sigma DEM gives
-    ``config`` itself.
+    checked where it is used: on the 20-run default campaign with 2 m posts (0.5 m sigma; session
+    14) the NEES stays in its band for 78-97 % of the flight (at least 80 % in 19 of 20 runs,
+    against 18 of 20 with 4 m posts) and the touchdown error is 0.99 m median against 1.54 m.
+    On a synthetic canyon with almost no relief along its axis (tests' ``_weak_axis_canyon``) the
+    along-axis fix error fell only from 6.9 to 4.8 m rms between 4 m and 2 m posts (1.3 m at 1 m
+    posts): where the terrain itself carries no along-axis information a finer DEM buys less.
+    The tilt floor is left alone (a DEM tilt over a few hundred metres also comes from the
+    attitude). A reference-sigma DEM gives ``config`` itself.
     """
     s = float(dem_sigma_m)
     if not (math.isfinite(s) and s > 0):

@@ -266,6 +266,8 @@ def dem_fix_config_for(config: NavigatorConfig, dem_sigma_m: float) -> Navigator
     On a synthetic canyon with almost no relief along its axis (tests' ``_weak_axis_canyon``) the
     along-axis fix error fell only from 6.9 to 4.8 m rms between 4 m and 2 m posts (1.3 m at 1 m
     posts): where the terrain itself carries no along-axis information a finer DEM buys less.
+    ``hazard_at_target``'s floor has enough: its touchdown error fell from 9.1 to 2.1 m (median of
+    10 seeds) with 2 m posts.
     The tilt floor is left alone (a DEM tilt over a few hundred metres also comes from the
     attitude). A reference-sigma DEM gives ``config`` itself.
     """

@@ -68,6 +68,9 @@ class NavigationBlock:
 
     def __init__(self, navigator: TerrainRelativeNavigator, T_body_sensor: dict, sensors: dict):
         self.navigator = navigator
+        # the navigator's config as built, before a prior map scaled its DEM-fix floors: each map
+        # attached scales from this, never from an already scaled config
+        self._config_for_reference_dem = navigator.config
         self.T_body_sensor = T_body_sensor
         self.sensors = sensors  # loop sensor name -> navigator sensor name (or None: not used)
         self.orbital_map = None
@@ -116,7 +119,7 @@ class NavigationBlock:
         corr_cells = float(extras.get("dem_error_correlation_cells", 4.0))
         # Lidar clouds registered on the DEM give absolute 3-D fixes (they replace the boresight altimeter)
         if self.use_dem_fix:
-            self.navigator.config = dem_fix_config_for(self.navigator.config, sigma)
+            self.navigator.config = dem_fix_config_for(self._config_for_reference_dem, sigma)
             self.navigator.dem = DemGrid(np.asarray(prior.dem_m, float), float(prior.origin_m[0]) + 0.5 * s,
                                          float(prior.origin_m[1]) + 0.5 * s, s, sigma, max(corr_cells, 1.0) * s)
         self.navigator.terrain_height_fn = self.prior_dem

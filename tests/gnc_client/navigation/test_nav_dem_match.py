@@ -317,6 +317,11 @@ def test_the_bootstrap_scale_scales_only_the_bootstrap_share():
         FU._scale_bootstrap(fix, 0.0)
 
 
+#: the NavigatorConfig fields a prior DEM's sigma scales (all in metres)
+_DEM_SIGMA_SCALED_FIELDS = ("dem_fix_floor_xy_m", "dem_fix_floor_z_m", "dem_fix_white_xy_m", "dem_fix_white_z_m",
+                            "dem_fix_bootstrap_floor_xy_m")
+
+
 def test_dem_fix_floors_follow_the_prior_dems_sigma():
     """The floors were measured on the 1 m-sigma DEM: that DEM keeps them, a finer one scales them,
     and the fix-bias covariance the filter then uses is the scaled one."""
@@ -326,8 +331,7 @@ def test_dem_fix_floors_follow_the_prior_dems_sigma():
     base = FU.NavigatorConfig()
     assert FU.dem_fix_config_for(base, FU.DEM_FIX_FLOORS_REFERENCE_SIGMA_M) is base
     half = FU.dem_fix_config_for(base, 0.5)
-    for name in ("dem_fix_floor_xy_m", "dem_fix_floor_z_m", "dem_fix_white_xy_m", "dem_fix_white_z_m",
-                 "dem_fix_bootstrap_floor_xy_m"):
+    for name in _DEM_SIGMA_SCALED_FIELDS:
         assert getattr(half, name) == pytest.approx(0.5 * getattr(base, name)), name
     assert half.dem_fix_tilt_floor_rad == base.dem_fix_tilt_floor_rad
     nav = FU.TerrainRelativeNavigator.__new__(FU.TerrainRelativeNavigator)
@@ -361,7 +365,6 @@ def test_the_navigation_block_scales_the_floors_to_the_prior_map_it_is_given():
     after = nav.navigator.config
     assert after.dem_fix_floor_xy_m == pytest.approx(0.5 * before.dem_fix_floor_xy_m)
     assert nav.navigator.dem.sigma_m == pytest.approx(0.5) and nav.navigator.dem.cell_m == 2.0
-    assert dataclasses.replace(after, dem_fix_floor_xy_m=before.dem_fix_floor_xy_m,
-                               dem_fix_floor_z_m=before.dem_fix_floor_z_m,
-                               dem_fix_white_xy_m=before.dem_fix_white_xy_m, dem_fix_white_z_m=before.dem_fix_white_z_m,
-                               dem_fix_bootstrap_floor_xy_m=before.dem_fix_bootstrap_floor_xy_m) == before
+    assert dataclasses.replace(after, **{f: getattr(before, f) for f in _DEM_SIGMA_SCALED_FIELDS}) == before
+    nav.attach_prior_map(prior)                     # a second map scales from the config as built
+    assert nav.navigator.config == after

@@ -33,7 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from scenes.schema import load_scene
+from scenes.schema import load_scene, scene_identity
 from scenes.seeding import seed_sequence
 
 RESULTS_FILE = "results.jsonl"
@@ -86,14 +86,20 @@ def _json_default(o: Any):
     return str(o)
 
 
-def execute_run(scene_path: str, run_index: int, seed: int, out_dir: str, server: str | None) -> dict:
-    """Fly one landing; never raises: a failure becomes a record with its reason."""
+def execute_run(scene_path: str, run_index: int, seed: int, out_dir: str, server: str | None,
+                scene_label: str | None = None, scene_sha256: str | None = None) -> dict:
+    """Fly one landing; never raises: a failure becomes a record with its reason.
+
+    ``scene_path`` is the file the worker loads; ``scene_label`` and ``scene_sha256`` are how the record
+    names it (the path the user gave and the content digest, never an absolute machine path).
+    """
     from .loop import run_landing  # imported in the worker
 
     t0 = time.perf_counter()
     run_dir = Path(out_dir) / "runs" / f"run_{run_index:04d}"
     try:
-        summary = run_landing(scene_path, seed=seed, out_dir=run_dir, server=server, progress=False, report=False)
+        summary = run_landing(scene_path, seed=seed, out_dir=run_dir, server=server, progress=False, report=False,
+                              scene_label=scene_label)
         record = dict(summary)
     except BaseException as exc:  # a crashed run is data, not the end of the campaign
         record = {
@@ -105,7 +111,9 @@ def execute_run(scene_path: str, run_index: int, seed: int, out_dir: str, server
         }
     record["run"] = run_index
     record["seed"] = seed
-    record["scene"] = scene_path
+    record["scene"] = scene_label if scene_label is not None else Path(scene_path).name
+    if scene_sha256 is not None:
+        record["scene_sha256"] = scene_sha256
     return record
 
 
@@ -113,7 +121,9 @@ def campaign_statistics(records: list[dict], landing_radius_m: float) -> dict:
     """Success rate, landing-error percentiles and CEP, fuel and nav error."""
     n = len(records)
     ok = [r for r in records if r.get("success")]
-    errs = np.array([r["landing_error_m"] for r in records if r.get("landing_error_m") is not None], float)
+    errs = np.array([r["distance_to_nominal_m"] for r in records if r.get("distance_to_nominal_m") is not None],
+                    float)
+    precision = np.array([r["landing_error_m"] for r in records if r.get("landing_error_m") is not None], float)
     fuel = np.array([r["fuel_used_kg"] for r in records if r.get("fuel_used_kg") is not None], float)
     nav = np.array([r["nav_position_error_at_touchdown_m"] for r in records
                     if r.get("nav_position_error_at_touchdown_m") is not None], float)
@@ -134,10 +144,14 @@ def campaign_statistics(records: list[dict], landing_radius_m: float) -> dict:
         "success_rate": len(ok) / n if n else None,
         "landed": sum(1 for r in records if r.get("landed")),
         "landing_radius_m": landing_radius_m,
-        "landing_error_m": {"p50": pct(errs, 50), "p90": pct(errs, 90), "p99": pct(errs, 99),
-                             "max": float(errs.max()) if errs.size else None},
-        # CEP: the radius holding half the touchdowns (the median radial miss).
+        # The requirement's figure: the touchdown's distance to the nominal (science) target.
+        "distance_to_nominal_m": {"p50": pct(errs, 50), "p90": pct(errs, 90), "p99": pct(errs, 99),
+                                  "max": float(errs.max()) if errs.size else None},
+        # CEP about the nominal target: the radius holding half the touchdowns.
         "cep_m": pct(errs, 50),
+        # Precision: the distance to the final (possibly retargeted) target the lander flew to.
+        "landing_error_m": {"p50": pct(precision, 50), "p90": pct(precision, 90), "p99": pct(precision, 99),
+                             "max": float(precision.max()) if precision.size else None},
         "fuel_used_kg": {"mean": float(fuel.mean()) if fuel.size else None, "p90": pct(fuel, 90)},
         "nav_position_error_at_touchdown_m": {"p50": pct(nav, 50), "max": float(nav.max()) if nav.size else None},
         # the true touchdown against the true ground the last HDA map chose (runs with a choice)
@@ -154,8 +168,8 @@ def plot_campaign(records: list[dict], stats: dict, out_dir: Path) -> list[str]:
     import matplotlib.pyplot as plt
 
     written = []
-    pts = [(r["touchdown_position_m"][0], r["touchdown_position_m"][1], bool(r.get("success")), r.get("target_m"))
-           for r in records if r.get("touchdown_position_m")]
+    pts = [(r["touchdown_position_m"][0], r["touchdown_position_m"][1], bool(r.get("success")), r.get("target_m"),
+            r.get("nominal_target_m")) for r in records if r.get("touchdown_position_m")]
     fig, axes = plt.subplots(1, 2, figsize=(11, 5))
     ax = axes[0]
     if pts:
@@ -168,21 +182,23 @@ def plot_campaign(records: list[dict], stats: dict, out_dir: Path) -> list[str]:
         if tgts:
             t = np.array(tgts)[:, :2]
             ax.scatter(t[:, 0], t[:, 1], c="k", marker="+", s=60, label="final targets")
-            c = t.mean(axis=0)
-            circle = plt.Circle(c, stats["landing_radius_m"], fill=False, ls="--", color="tab:blue")
-            ax.add_patch(circle)
+        nominal = [p[4] for p in pts if p[4] is not None]
+        if nominal:
+            c = np.array(nominal[0])[:2]
+            ax.scatter([c[0]], [c[1]], c="tab:blue", marker="*", s=90, label="nominal target")
+            ax.add_patch(plt.Circle(c, stats["landing_radius_m"], fill=False, ls="--", color="tab:blue"))
     ax.set_aspect("equal")
     ax.set_xlabel("x east [m]")
     ax.set_ylabel("y north [m]")
     ax.set_title("Touchdown dispersion")
     ax.legend(loc="best", fontsize=8)
     ax = axes[1]
-    errs = [r["landing_error_m"] for r in records if r.get("landing_error_m") is not None]
+    errs = [r["distance_to_nominal_m"] for r in records if r.get("distance_to_nominal_m") is not None]
     if errs:
         ax.hist(errs, bins=max(5, int(math.sqrt(len(errs)) * 2)), color="tab:blue")
         ax.axvline(stats["landing_radius_m"], color="tab:red", ls="--", label="requirement")
         ax.legend()
-    ax.set_xlabel("landing error [m]")
+    ax.set_xlabel("distance to the nominal target [m]")
     ax.set_ylabel("runs")
     ax.set_title(f"success {stats['successes']}/{stats['runs']}")
     fig.tight_layout()
@@ -203,6 +219,7 @@ def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int =
         raise ValueError(f"--workers must be >= 1, got {workers}")
     scene = load_scene(scene_path)
     scene_path = str(Path(scene.source_path))
+    identity = scene_identity(scene)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     done = {int(r["run"]) for r in read_results(out)}
@@ -221,7 +238,7 @@ def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int =
             client = Client(cluster)
         try:
             futures = [client.submit(execute_run, scene_path, i, run_seed(scene.seed, i), str(out), server,
-                                     key=f"landing-{i}-{run_seed(scene.seed, i)}", pure=False) for i in todo]
+                                     identity["path"], identity["sha256"], key=f"landing-{i}-{run_seed(scene.seed, i)}", pure=False) for i in todo]
             bar = None
             if progress:
                 from tqdm import tqdm
@@ -247,7 +264,9 @@ def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int =
     records = sorted(read_results(out), key=lambda r: r["run"])
     records = [r for r in records if r["run"] < runs]
     stats = campaign_statistics(records, scene.requirements.landing_radius_m)
-    stats["scene"] = scene_path
+    stats["scene"] = identity["path"]
+    stats["scene_name"] = identity["name"]
+    stats["scene_sha256"] = identity["sha256"]
     stats["plots"] = plot_campaign(records, stats, out)
     (out / "summary.json").write_text(json.dumps(stats, indent=2, sort_keys=True, default=_json_default))
     return stats

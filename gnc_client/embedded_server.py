@@ -98,6 +98,8 @@ class EmbeddedServer:
         self.process: subprocess.Popen | None = None
         self.address: ServerAddress | None = None
         self._stderr_tail: deque[str] = deque(maxlen=50)
+        self._log = None
+        self._pumps: list[threading.Thread] = []
 
     def __enter__(self) -> "EmbeddedServer":
         self.start()
@@ -115,7 +117,7 @@ class EmbeddedServer:
         env.setdefault("PYTHONUNBUFFERED", "1")
         self.process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
                                         start_new_session=True)
-        log = open(self.log_path, "a", encoding="utf-8") if self.log_path else None
+        log = self._log = open(self.log_path, "a", encoding="utf-8") if self.log_path else None
 
         def pump_stderr(stream, sink):
             for line in stream:
@@ -124,7 +126,7 @@ class EmbeddedServer:
                     sink.write(line)
                     sink.flush()
 
-        threading.Thread(target=pump_stderr, args=(self.process.stderr, log), daemon=True).start()
+        self._pumps = [threading.Thread(target=pump_stderr, args=(self.process.stderr, log), daemon=True)]
         ready: list[str] = []
 
         def read_ready(stream):
@@ -135,10 +137,13 @@ class EmbeddedServer:
             for _ in stream:  # keep draining so the child never blocks on a full pipe
                 pass
 
-        threading.Thread(target=read_ready, args=(self.process.stdout,), daemon=True).start()
+        self._pumps.append(threading.Thread(target=read_ready, args=(self.process.stdout,), daemon=True))
+        for pump in self._pumps:
+            pump.start()
         deadline = time.monotonic() + self.start_timeout_s
         while not ready:
             if self.process.poll() is not None:
+                self._release()
                 raise ServerStartError(
                     f"sensor server exited with code {self.process.returncode} before ready:\n" + "\n".join(self._stderr_tail))
             if time.monotonic() > deadline:
@@ -150,14 +155,28 @@ class EmbeddedServer:
 
     def stop(self, timeout_s: float = 10.0) -> None:
         proc = self.process
-        if proc is None or proc.poll() is not None:
+        if proc is None:
             return
-        try:
-            os.killpg(proc.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            return
-        try:
-            proc.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=timeout_s)
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait(timeout=timeout_s)
+        self._release(timeout_s)
+
+    def _release(self, timeout_s: float = 10.0) -> None:
+        """Close what start() opened, once the child is gone: the pumps end at the pipes' EOF."""
+        for pump in self._pumps:
+            pump.join(timeout=timeout_s)
+        self._pumps = []
+        for stream in (self.process.stdout, self.process.stderr):
+            if stream is not None:
+                stream.close()
+        if self._log is not None:
+            self._log.close()
+            self._log = None

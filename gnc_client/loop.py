@@ -854,7 +854,8 @@ class LandingSimulation:
             nav_position_error_at_touchdown_m=float(np.linalg.norm(est.position_m - t.position_m)),
             nav_velocity_error_at_touchdown_m_per_s=float(np.linalg.norm(est.velocity_m_per_s - v)),
             retargets=st.retargets, replans=st.replans, sim_time_s=float(st.t_s - s.initial_state.t_s),
-            wall_time_s=float(time.perf_counter() - self.wall_t0), seed=self.seed, scene=s.source_path,
+            wall_time_s=float(time.perf_counter() - self.wall_t0), seed=self.seed, scene=s.source_label,
+            scene_name=s.scene.name, scene_sha256=s.source_sha256,
             versions=versions(), failure_reason=st.failure_reason, target_m=st.target_m.tolist(),
             nominal_target_m=self.nominal_target_m.tolist(), deadline_misses=st.deadline_misses,
             touchdown_vertical_speed_m_per_s=vert, touchdown_horizontal_speed_m_per_s=horiz,
@@ -873,8 +874,11 @@ class LandingSimulation:
         if not st.landed:
             reasons.append(st.failure_reason or "did not land")
         else:
-            if out["landing_error_m"] > R.landing_radius_m:
-                reasons.append(f"landing error {out['landing_error_m']:.1f} m over {R.landing_radius_m} m")
+            # The mission's requirement is about the science site: the nominal target, not the
+            # self-chosen final one (landing_error_m, a precision figure, is small by construction).
+            if out["distance_to_nominal_m"] > R.landing_radius_m:
+                reasons.append(f"landed {out['distance_to_nominal_m']:.1f} m from the nominal target, "
+                               f"over {R.landing_radius_m} m")
             if vert > R.touchdown_vertical_speed_max_m_per_s:
                 reasons.append(f"vertical speed {vert:.2f} m/s over {R.touchdown_vertical_speed_max_m_per_s}")
             if horiz > R.touchdown_horizontal_speed_max_m_per_s:
@@ -923,13 +927,22 @@ def versions() -> dict:
 
 def run_landing(scene_path: str | Path | None = None, seed: int | None = None, out_dir: str | Path | None = None,
                 server: str | None = None, target_xy_m=None, realtime: bool = False, progress: bool = True,
-                report: bool = True, token: str | None = None) -> dict:
-    """Fly one landing end to end and write its run directory; returns the summary."""
+                report: bool = True, token: str | None = None, scene_label: str | None = None) -> dict:
+    """Fly one landing end to end and write its run directory; returns the summary.
+
+    ``scene_label`` names the scene in the records when the path loaded is not the one the user gave
+    (a campaign hands its workers a resolved path).
+    """
     scene = load_scene(scene_path)
+    if scene_label is not None:
+        scene = dataclasses.replace(scene, source_label=scene_label)
     if seed is not None:
         scene = replace_seed(scene, seed)
     out = Path(out_dir) if out_dir is not None else None
     recorder = RunRecorder(out, keep_frames=report)
+    if out is not None:
+        # The exact scene text beside the records, so the run directory is read on its own.
+        (out / "scene.toml").write_bytes(Path(scene.source_path).read_bytes())
     embedded = None
     try:
         if server:

@@ -16,6 +16,7 @@ here, so the dataclasses mirror the file one to one.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import difflib
 import math
 import tomllib
@@ -435,6 +436,10 @@ class Scene:
     hda: Hda = spec(Hda())
     simulation: Simulation = spec(Simulation())
     source_path: str = field(default="", compare=False, metadata={"internal": True})
+    # How records name the scene: the path as the user gave it (never resolved to an absolute
+    # machine path) and the SHA-256 of the file's text, which pins the exact content.
+    source_label: str = field(default="", compare=False, metadata={"internal": True})
+    source_sha256: str = field(default="", compare=False, metadata={"internal": True})
 
     # Derived views, so consumers do not rebuild them.
     @property
@@ -649,7 +654,8 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"{source}: not valid TOML: {exc}") from None
     scene = _build(ctx, Scene, raw, "")
-    scene = dataclasses.replace(scene, source_path=str(source))
+    scene = dataclasses.replace(scene, source_path=str(source), source_label=str(source),
+                                source_sha256=hashlib.sha256(text.encode("utf-8")).hexdigest())
     _cross_check(ctx, scene)
     return scene
 
@@ -665,7 +671,25 @@ def load_scene(path: str | Path | None = None) -> Scene:
         raise SceneError(f"{p}: scene file not found") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(f"{p}: cannot read scene file: {exc}") from None
-    return parse_scene(text, str(p.resolve()))
+    scene = parse_scene(text, str(p.resolve()))
+    return dataclasses.replace(scene, source_label=_scene_label(Path(path) if path is not None else p, p))
+
+
+def _scene_label(given: Path, found: Path) -> str:
+    """The path as given, relative to the working directory; a file under neither it nor ``scenes/`` by name."""
+    if found.parent.resolve() == SCENES_DIR.resolve() and given.parent == Path("."):
+        return found.name
+    if not given.is_absolute():
+        return given.as_posix()
+    try:
+        return given.resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return found.name
+
+
+def scene_identity(scene: Scene) -> dict:
+    """How a run or campaign record names its scene: the path as given, the name, the content digest."""
+    return {"path": scene.source_label, "name": scene.scene.name, "sha256": scene.source_sha256}
 
 
 def replace_seed(scene: Scene, seed: int) -> Scene:

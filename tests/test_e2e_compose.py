@@ -110,7 +110,8 @@ def _compose_flow(tmp_path, token, base, host, srv_wrap, gnc_wrap):
             gnc_wrap + [sys.executable, "-m", "tigerstripe.cli", "land", str(SCENE), "--server", f"{host}:{base}",
                         "--token-file", str(token), "--out", str(out), "--quiet"],
             capture_output=True, text=True, timeout=600, cwd=ROOT)
-        assert land.returncode in (0, 1), land.stderr[-3000:]
+        # The small scene's end-to-end landing must succeed, not merely finish.
+        assert land.returncode == 0, land.stderr[-3000:]
         assert "Traceback" not in land.stderr
         summary = json.loads((out / "summary.json").read_text())
         for key in ("landed", "landing_error_m", "distance_to_nominal_m", "touchdown_position_m",
@@ -121,7 +122,8 @@ def _compose_flow(tmp_path, token, base, host, srv_wrap, gnc_wrap):
         assert summary["landed"] is True
         assert summary["touchdown_slope_deg"] is not None
         assert 0 < summary["fuel_used_kg"] < 250
-        assert (land.returncode == 0) == bool(summary["success"])
+        assert summary["success"] is True, summary.get("failure_reason")
+        assert summary["distance_to_nominal_m"] <= 50.0
         assert (out / "trajectory.csv").stat().st_size > 1000
         assert (out / "events.jsonl").read_text().count('"kind": "plan"') >= 1
         assert (out / "report.html").exists()

@@ -131,7 +131,7 @@ def load_requirements(summary: dict | None, run_dir: Path) -> tuple[dict, str]:
 
     from scenes.schema import Requirements, load_scene
 
-    candidates = []
+    candidates = [run_dir / "scene.toml"]
     if summary and isinstance(summary.get("scene"), str) and summary["scene"]:
         candidates.append(Path(summary["scene"]))
     candidates += sorted(run_dir.glob("scene_seed_*.toml"))
@@ -173,8 +173,11 @@ def success_criteria(summary: dict, requirements: dict) -> list[Criterion]:
             return Criterion(name, "—", f"≤ {lim:g} {unit}", "unknown")
         return Criterion(name, fmt.format(value) + f" {unit}", f"≤ {lim:g} {unit}", "pass" if value <= lim else "fail")
 
-    out.append(limit("landing error (to the final target)", _num(summary.get("landing_error_m")),
+    out.append(limit("distance to the nominal target", _num(summary.get("distance_to_nominal_m")),
                      requirements["landing_radius_m"], "m", "{:.1f}"))
+    precision = _num(summary.get("landing_error_m"))
+    out.append(Criterion("distance to the final target (precision)",
+                         "—" if precision is None else f"{precision:.2f} m", "reported, not a requirement", "info"))
     out.append(limit("touchdown vertical speed", vert, requirements["touchdown_vertical_speed_max_m_per_s"], "m/s"))
     out.append(limit("touchdown horizontal speed", horiz, requirements["touchdown_horizontal_speed_max_m_per_s"],
                      "m/s"))
@@ -207,7 +210,8 @@ def _scene_rows(summary, data: RunData, requirements: dict, req_source: str) -> 
     from .html import fmt_value
 
     s = summary or {}
-    rows = [("run directory", str(data.run_dir.resolve())), ("scene file", fmt_value(s.get("scene"))),
+    rows = [("run directory", data.run_dir.name), ("scene file", fmt_value(s.get("scene"))),
+            ("scene SHA-256", fmt_value(s.get("scene_sha256"))),
             ("seed", fmt_value(s.get("seed"))),
             ("requirements", f"{fmt_value(requirements)} ({req_source})"),
             ("trajectory rows", str(data.n_rows)), ("events", str(len(data.events))),

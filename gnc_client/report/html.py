@@ -33,7 +33,7 @@ class Criterion:
     name: str
     value: str
     limit: str
-    status: str               # "pass", "fail" or "unknown"
+    status: str               # "pass", "fail", "unknown", or "info" (a figure reported beside the requirements)
 
 
 _CSS = """
@@ -43,7 +43,7 @@ h1{font-size:1.5em;margin:.2em 0} h2{font-size:1.2em;border-bottom:1px solid #cc
 table{border-collapse:collapse;font-size:.88em;margin:.4em 0} td,th{border:1px solid #ddd;padding:3px 7px;
 text-align:left;vertical-align:top} th{background:#f3f3f3}
 .badge{display:inline-block;padding:3px 12px;border-radius:4px;font-weight:bold;color:#fff}
-.pass{background:#dff0d8}.fail{background:#f2dede}.unknown{background:#fcf8e3}
+.pass{background:#dff0d8}.fail{background:#f2dede}.unknown{background:#fcf8e3}.info{background:#eef2f7}
 .badge.pass{background:#2e7d32}.badge.fail{background:#c62828}.badge.unknown{background:#a68a00}
 figure{margin:1em 0 1.6em 0} figure img{max-width:100%;height:auto;border:1px solid #eee}
 figcaption{font-size:.88em;color:#444;margin-top:.3em}

@@ -61,6 +61,9 @@ RESOLVE_CELLS = 2.0     # a block is drawn where it spans at least this many cel
 
 
 def golombek_q(k: float) -> float:
+    """The law's decay rate q(k) = 1.79 + 0.152 / k (per metre), defined for a rock area fraction k > 0."""
+    if not k > 0:
+        raise ValueError(f"golombek_q: the rock area fraction k must be > 0, got {k}")
     return 1.79 + 0.152 / k
 
 
@@ -109,6 +112,8 @@ def expected_block_count(b, area_m2: float) -> float:
 
 
 def _sample_diameters(b, law: str, dmin: float, dmax: float, u: np.ndarray) -> np.ndarray:
+    if u.size == 0:          # no block of this part (a zero rock fraction, density or diameter range)
+        return np.empty(0)
     if law == "golombek":
         D, cum = _golombek_table(b.rock_area_fraction, dmin, dmax)
         return np.interp(u * cum[-1], cum, D)

@@ -3,9 +3,9 @@
 Writes levels/ (GeoTIFF or npz per level: height_m, albedo, temperature_K,
 material; and the ground truth slope_deg, roughness_m, hazard on the two finest
 levels), blocks.csv, the finest level as a PLY mesh, previews/*.png (hillshade,
-slope, temperature, hazard) and manifest.json (digest, levels, blocks, timings).
-Two runs with the same scene and seed write byte-identical files (the
-manifest's timings_s aside).
+slope, temperature, hazard), manifest.json (digest, levels, blocks) and
+timings.json. Two runs with the same scene and seed write byte-identical files,
+timings.json (wall-clock build and write times) aside.
 
 Exit codes: 0 done, 2 bad arguments or a bad scene/DEM (one line on stderr).
 Also runnable as `python -m sensor_server.terrain.cli`.

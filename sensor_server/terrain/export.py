@@ -5,7 +5,9 @@ Byte-identical output for identical input is a requirement (runs are compared
 by hash): GeoTIFFs carry no date/time tag (GDAL writes none unless asked),
 PNGs are written by OpenCV (no timestamp chunks), npz archives are written with
 a fixed zip date, PLY through trimesh's binary writer (no time in the header),
-JSON with sorted keys. Only the manifest's "timings_s" differ between runs.
+JSON with sorted keys. The build and write timings go to ``timings.json``, the one
+file documented as differing between runs; every other file, the manifest included, is
+byte-identical.
 
 Georeferencing: each GeoTIFF's affine transform maps pixel (col, row) to scene
 metres (x east, y north), north up (row 0 is the north edge), with vertex [iy, ix]
@@ -201,7 +203,20 @@ def export_terrain(t: NestedTerrain, scene, out_dir, fmt: str = "geotiff", mesh:
         "seed": t.seed, "digest": terrain_digest(t), "format": fmt, "frame": _frame_text(scene),
         "levels": level_info, "block_count": len(t.blocks),
         "plume_sources_m": {n: [float(v) for v in p] for n, p in zip(t.plume_names, t.plume_sources_m)},
-        "files": sorted(files), "timings_s": {k: round(float(v), 3) for k, v in (timings_s or {}).items()},
+        "files": sorted(files),
+        # wall-clock figures vary from run to run, so they live apart from the deterministic manifest
+        "timings_file": TIMINGS_FILE,
     }
     (out / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    write_timings(out, timings_s or {})
     return manifest
+
+
+TIMINGS_FILE = "timings.json"
+
+
+def write_timings(out: Path, timings_s: dict) -> None:
+    """Build and write times in seconds: the one output that is not deterministic."""
+    (Path(out) / TIMINGS_FILE).write_text(
+        json.dumps({k: round(float(v), 3) for k, v in timings_s.items()}, indent=2, sort_keys=True) + "\n",
+        encoding="utf-8")

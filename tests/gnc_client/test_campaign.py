@@ -3,6 +3,7 @@ a crashed run is recorded with its reason, and statistics are right."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ import pytest
 from gnc_client.embedded_server import free_port_block
 from gnc_client.campaign import (append_result, campaign_statistics, execute_run, read_results, run_campaign,
                                  run_seed)
-from scenes.schema import SCENES_DIR, load_scene
+from scenes.schema import SCENES_DIR, load_scene, scene_identity
 from sensor_server.app import build_backends
 from sensor_server.daemon import start_in_thread
 
@@ -50,15 +51,19 @@ def test_torn_last_line_is_ignored_and_the_next_record_starts_clean(tmp_path):
 
 
 def test_statistics_against_hand_computed_values():
-    recs = [{"run": i, "success": e <= 50, "landed": True, "landing_error_m": e, "fuel_used_kg": 10.0 + i,
-             "nav_position_error_at_touchdown_m": 1.0, "touchdown_from_chosen_ground_m": g}
+    recs = [{"run": i, "success": e <= 50, "landed": True, "distance_to_nominal_m": e, "landing_error_m": e / 10,
+             "fuel_used_kg": 10.0 + i, "nav_position_error_at_touchdown_m": 1.0, "touchdown_from_chosen_ground_m": g}
             for i, (e, g) in enumerate([(5.0, 0.5), (10.0, None), (20.0, 1.5), (60.0, 0.3)])]
     recs.append({"run": 4, "success": False, "landed": False, "failure_reason": "crashed: boom"})
     st = campaign_statistics(recs, 50.0)
     ground = st["touchdown_from_chosen_ground_m"]     # only the runs where a map chose a site
     assert ground["runs"] == 3 and ground["p50"] == pytest.approx(0.5) and ground["max"] == 1.5
     assert st["runs"] == 5 and st["successes"] == 3 and st["success_rate"] == pytest.approx(0.6)
+    # CEP and the distance percentiles are about the nominal target; precision beside them
     assert st["cep_m"] == pytest.approx(np.median([5.0, 10.0, 20.0, 60.0]))
+    assert st["distance_to_nominal_m"]["max"] == 60.0
+    assert st["distance_to_nominal_m"]["p90"] == pytest.approx(np.percentile([5.0, 10.0, 20.0, 60.0], 90))
+    assert st["landing_error_m"]["p50"] == pytest.approx(np.median([0.5, 1.0, 2.0, 6.0]))
     assert st["failures"]["crashed"] == 1
 
 
@@ -66,13 +71,17 @@ def test_statistics_against_hand_computed_values():
 def test_campaign_runs_on_dask_resumes_and_keeps_finished_runs(tmp_path, shared_server):
     out = tmp_path / "campaign"
     stats = run_campaign(SCENE, runs=2, out_dir=out, workers=2, server=shared_server, progress=False)
+    identity = scene_identity(load_scene(SCENE))
     records = read_results(out)
     assert sorted(r["run"] for r in records) == [0, 1]
     assert all(r["seed"] == run_seed(load_scene(SCENE).seed, r["run"]) for r in records)
     assert stats["runs"] == 2
     # Whatever the landings' outcome, each record is a full summary, never a crash.
     for r in records:
-        assert "landed" in r and "landing_error_m" in r and "versions" in r
+        assert "landed" in r and "landing_error_m" in r and "distance_to_nominal_m" in r and "versions" in r
+        # the scene is named as given, with its digest, never by an absolute machine path
+        assert r["scene"] == identity["path"] and not Path(r["scene"]).is_absolute()
+        assert r["scene_sha256"] == identity["sha256"]
         assert not str(r.get("failure_reason") or "").startswith(("crashed", "worker lost")), r["failure_reason"]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs"] == 2 and (out / "campaign.png").stat().st_size > 0

@@ -1,6 +1,8 @@
 """`tigerstripe land` at the edge: bad arguments, and SIGTERM stops the embedded server."""
 from __future__ import annotations
 
+import hashlib
+import json
 import signal
 import subprocess
 import sys
@@ -74,3 +76,22 @@ def test_embedded_server_does_not_outlive_a_killed_landing(tmp_path):
     while time.monotonic() < deadline and any(Path(f"/proc/{p}").exists() for p in server_pids):
         time.sleep(0.5)
     assert not any(Path(f"/proc/{p}").exists() for p in server_pids), "orphaned embedded server"
+
+
+@pytest.mark.slow
+def test_a_landing_on_the_small_scene_ends_with_its_summary_and_no_resource_warning(tmp_path):
+    """What a user's first run prints: the summary line on stdout, and no unclosed file or pipe."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-W", "always::ResourceWarning", "-m", "tigerstripe.cli", "land",
+                           str(SCENE), "--out", str(out), "--quiet", "--no-report"],
+                          capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "ResourceWarning" not in proc.stderr and "unclosed" not in proc.stderr, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["success"] is True and summary["landed"] is True
+    # the run directory names the scene as given, with its digest, and keeps the scene's text
+    recorded = json.loads((out / "summary.json").read_text())
+    assert not Path(recorded["scene"]).is_absolute()
+    assert recorded["scene_sha256"] == hashlib.sha256(SCENE.read_bytes()).hexdigest()
+    assert (out / "scene.toml").read_bytes() == SCENE.read_bytes()

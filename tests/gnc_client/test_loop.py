@@ -86,9 +86,24 @@ def test_realtime_paces_the_loop_to_the_wall_clock(server):
             sim.step()
         wall = time.perf_counter() - t0
         sim_s = 15 * sim.dt_s
-        # Never faster than real time; a tick that overruns its dt is counted as a deadline miss.
+        # Never faster than real time.
         assert wall >= 0.95 * sim_s
-        assert sim.state.deadline_misses >= 0
+        # A tick that overruns its dt is counted as a deadline miss and logged: one tick is made slow.
+        misses_before = sim.state.deadline_misses
+        events = []
+        sim.event = lambda kind, **fields: events.append((kind, fields))
+        follow = sim._follow_site
+
+        def slow_follow():
+            follow()
+            time.sleep(1.5 * sim.dt_s)
+
+        sim._follow_site = slow_follow
+        sim.step()
+        sim._follow_site = follow
+        assert sim.state.deadline_misses == misses_before + 1
+        misses = [f for k, f in events if k == "deadline_miss"]
+        assert len(misses) == 1 and misses[0]["tick_wall_s"] > misses[0]["dt_s"] == pytest.approx(sim.dt_s)
         assert sim.summary()["deadline_misses"] == sim.state.deadline_misses
     finally:
         link.close()

@@ -154,7 +154,7 @@ def make_run(run_dir: Path, rows: int = 2000, cycles: int = 30, video_frames: in
     rec.terrain_context({"x_m": gx, "y_m": gy, "z_m": terrain_z(gx, gy)})
     if summary:
         out = {k: None for k in SUMMARY_KEYS}
-        out.update(landed=True, success=False, landing_error_m=7.2, distance_to_nominal_m=7.2,
+        out.update(landed=True, success=False, landing_error_m=1.3, distance_to_nominal_m=7.2,
                    touchdown_position_m=pos[-1], touchdown_velocity_m_per_s=[0.3, 0.4, -1.1],
                    touchdown_vertical_speed_m_per_s=1.1, touchdown_horizontal_speed_m_per_s=0.5000001,
                    touchdown_slope_deg=4.0, touchdown_on_hazard=False, fuel_used_kg=80.0,
@@ -241,7 +241,8 @@ def test_report_files_and_page(report):
     # summary, criteria with the horizontal speed (0.5000001 > 0.5 m/s) failing and the rest passing
     assert re.search(r'<tr class="fail"><td>touchdown horizontal speed', text)
     assert re.search(r'<tr class="pass"><td>touchdown vertical speed</td><td>1.10 m/s</td><td>≤ 1.5 m/s', text)
-    assert re.search(r'<tr class="pass"><td>landing error \(to the final target\)</td><td>7.2 m</td><td>≤ 50 m', text)
+    assert re.search(r'<tr class="pass"><td>distance to the nominal target</td><td>7.2 m</td><td>≤ 50 m', text)
+    assert re.search(r'<tr class="info"><td>distance to the final target \(precision\)</td><td>1.30 m</td>', text)
     assert "[requirements] of" in text and "baghdad_sulcus.toml" in text
     # event log: the retarget with its reason, the dropout, the plans
     assert "current target unsafe (rocks); retarget" in text
@@ -338,14 +339,19 @@ def test_detection_scores_against_counts():
 def test_success_criteria_use_the_scene_requirements():
     req, source = load_requirements({"scene": "scenes/baghdad_sulcus.toml"}, Path("."))
     assert req["landing_radius_m"] == 50.0 and "baghdad_sulcus" in source
+    # The requirement is the distance to the nominal target; the final target's is precision only.
     crit = {c.name: c.status for c in success_criteria(
-        {"landed": True, "landing_error_m": 60.0, "touchdown_velocity_m_per_s": [0.1, 0.0, -1.0],
-         "touchdown_on_hazard": None, "success": False}, req)}
-    assert crit["landing error (to the final target)"] == "fail"
+        {"landed": True, "landing_error_m": 0.8, "distance_to_nominal_m": 60.0,
+         "touchdown_velocity_m_per_s": [0.1, 0.0, -1.0], "touchdown_on_hazard": None, "success": False}, req)}
+    assert crit["distance to the nominal target"] == "fail"
+    assert crit["distance to the final target (precision)"] == "info"
     assert crit["touchdown vertical speed"] == "pass" and crit["touchdown horizontal speed"] == "pass"
     assert crit["touchdown site free of hazards"] == "unknown" and crit["overall (loop's verdict)"] == "fail"
+    near = {c.name: c.status for c in success_criteria(
+        {"landed": True, "landing_error_m": 60.0, "distance_to_nominal_m": 30.0}, req)}
+    assert near["distance to the nominal target"] == "pass"
     crashed = {c.name: c.status for c in success_criteria({"landed": False, "success": False}, req)}
-    assert set(crashed.values()) == {"fail"}
+    assert {v for k, v in crashed.items() if "precision" not in k} == {"fail"}
 
 
 def test_crashed_run_without_lidar_hda_or_summary(tmp_path):

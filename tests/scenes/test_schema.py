@@ -23,7 +23,8 @@ def test_shipped_scenes_load():
             warnings.simplefilter("ignore", SceneWarning)
             scene = load_scene(path)
         assert scene.scene.name == path.stem
-        assert scene.seed >= 0
+        # the seed is the file's own value (the schema would accept a missing one as a default)
+        assert f"seed = {scene.seed}" in path.read_text()
         assert len(scene.terrain.levels) >= 1
 
 

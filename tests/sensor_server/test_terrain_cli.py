@@ -41,10 +41,14 @@ def test_cli_writes_byte_identical_files_twice(tmp_path):
     assert set(ha) == set(hb)
     kinds = {Path(k).suffix for k in ha}
     assert {".tif", ".png", ".ply", ".csv", ".json"} <= kinds
-    assert {k for k in ha if ha[k] != hb[k]} <= {"manifest.json"}
-    ma, mb = (json.loads((d / "manifest.json").read_text()) for d in (a, b))
-    ma.pop("timings_s"), mb.pop("timings_s")
-    assert ma == mb and len(ma["levels"]) == 3 and ma["block_count"] > 0
+    # Only the documented timing file may differ; the manifest is byte-identical.
+    assert {k for k in ha if ha[k] != hb[k]} <= {"timings.json"}
+    assert ha["manifest.json"] == hb["manifest.json"]
+    ma = json.loads((a / "manifest.json").read_text())
+    assert "timings_s" not in ma and ma["timings_file"] == "timings.json"
+    assert len(ma["levels"]) == 3 and ma["block_count"] > 0
+    timings = json.loads((a / "timings.json").read_text())
+    assert timings["total"] > 0 and all(v >= 0 for v in timings.values())
 
 
 def test_geotiff_levels_are_georeferenced_and_round_trip(tmp_path, small):

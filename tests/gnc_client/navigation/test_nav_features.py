@@ -40,8 +40,8 @@ def test_essential_matrix_errors_are_no_model():
     # degenerate input (all points equal) must not raise, whatever OpenCV does inside solvePoly
     pts = np.zeros((20, 2))
     mask, E = F.ransac_inliers(pts, pts, "essential", 1.0, K=np.eye(3) * 500 + np.diag([0, 0, -499]))
-    assert E is None or mask.dtype == bool
-    assert mask.shape == (20,)
+    assert mask.dtype == bool and mask.shape == (20,)
+    assert E is None or (E.shape[-2:] == (3, 3) and np.isfinite(E).all())
     mask, E = F.ransac_inliers(pts[:3], pts[:3], "essential", 1.0, K=np.eye(3))
     assert E is None and not mask.any()
     with pytest.raises(ValueError, match="K"):

@@ -7,8 +7,8 @@ mount) on a level lander descending along the approach at 20 m/s; at every
 --step-m of altitude a pair of frames 0.5 s apart is rendered with noise,
 ORB (fastThreshold=5) keypoints are matched with cross-checked Hamming
 distance, and a match counts as correct when the terrain point seen by frame A
-(ray through the height field) projects into frame B within 2 px. The issue's
-figure is the worst count over the descent (>= 50 wanted).
+(ray through the height field) projects into frame B within 2 px. The figure
+that counts is the worst count over the descent (the requirement is >= 50).
 """
 from __future__ import annotations
 

@@ -191,7 +191,7 @@ def plot_campaign(records: list[dict], stats: dict, out_dir: Path) -> list[str]:
     ax.set_xlabel("x east [m]")
     ax.set_ylabel("y north [m]")
     ax.set_title("Touchdown dispersion")
-    ax.legend(loc="best", fontsize=8)
+    ax.legend(loc="lower left", fontsize=7, framealpha=0.6)
     ax = axes[1]
     errs = [r["distance_to_nominal_m"] for r in records if r.get("distance_to_nominal_m") is not None]
     if errs:

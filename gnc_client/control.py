@@ -426,8 +426,8 @@ def control_command(t_s: float, position_m, velocity_m_per_s, mass_kg: float, re
         fraction = terminal_descent_fraction(v, params, offset_m)
         speed_max_m_per_s, accel_max_m_per_s2, tilt_max_deg = terminal_divert_limits(fraction, params, offset_m)
         # No vertical error in the cascade: its speed cap is a 3-D norm, and the plan's height
-        # (a stale long plan can be 100 m off) would starve the horizontal hold and divert
-        # (campaign seed 992313089 hovered 9 m off the target at 0.02 m/s until the time limit).
+        # (a stale long plan can be 100 m off) would starve the horizontal hold and divert, and
+        # the lander would hover metres off the target until the time limit.
         p_ref = np.array([target[0], target[1], r[2]])
         v_ref = np.array([0.0, 0.0, v[2]])
         a_des = feedback_acceleration_m_per_s2(p_ref - r, v_ref - v, params, speed_max_m_per_s, accel_max_m_per_s2)

@@ -6,8 +6,8 @@ Terrain sensors fix the attitude only weakly: a landmark map that turns with the
 images as well as one that does not, and the orbital DEM constrains a tilt only to tenths of a
 degree. The Lidar puts every HDA point into the scene through the estimated attitude, so at a
 slant range r an attitude error ``dtheta`` moves the hazard map by ``r * dtheta``: 0.1 deg at
-1 km is 1.7 m, more than three 0.5 m map cells (session 7 measured 2.2 m of map misplacement
-above 600 m beyond the navigation *position* error). Every flown lander carries a star tracker
+1 km is 1.7 m, more than three 0.5 m map cells, beyond the navigation *position* error. Every
+flown lander carries a star tracker
 for this (Apollo's AOT, Phoenix, Chang'e, Mars 2020 through cruise hand-over).
 
 What is measured

@@ -5,8 +5,8 @@
 Each HDA cycle saved in ``RUN_DIR/hazard/hda_NNN.npz`` holds the fused safety map and the
 ground-truth hazard mask of the same grid (from the truth socket, for scoring only). A cell
 counts as flagged when its safety is below the retarget threshold; only cells the sensors saw
-are scored, and only those within ``radius_m`` of the site chosen in that cycle (the issue's
-"truly unsafe cells within 50 m of the chosen site"). Rates are pooled over cells, and also
+are scored, and only those within ``radius_m`` of the site chosen in that cycle (the truly
+unsafe cells within 50 m of the chosen site). Rates are pooled over cells, and also
 reported per altitude band when the run's events give the cycle's altitude, and per sensor
 (each sensor's own safety map over the cells it saw, before fusion), by altitude band too.
 
@@ -22,9 +22,9 @@ Three more views of the fused map separate what limits it:
   whole-cell shift that best lays the measured slope map on the truth slope map
   (:func:`registration_shift_cells`). The Lidar cloud is put into the scene with the estimated
   position *and attitude*, so from 700 m up a 0.1 mrad attitude error moves the map as much as
-  the position error does; the position-only correction above then leaves 1.4-2.2 m (median) of
-  misplacement in the maps above 300 m of the session-6 campaign. The registration takes out
-  all of it, whatever its source, and measures the detection alone.
+  the position error does, and the position-only correction above leaves that part. The
+  registration takes out all of the misplacement, whatever its source, and measures the
+  detection alone.
 
 * ``lidar_assessed_as_flown``: the Lidar cells with the truth moved by the navigation error at
   *touchdown* (the last row of ``trajectory.csv``). The lander flies to a map cell p until its
@@ -35,7 +35,7 @@ Three more views of the fused map separate what limits it:
   site (``[hda] anchor_site``) the lander flies to p plus the site's move since the map
   (``site_shift_x_m``/``_y_m``), so the truth is moved by the touchdown error less that move.
 
-With a star tracker (``[sensors.star_tracker]``, on in the default scenes since session 9) the
+With a star tracker (``[sensors.star_tracker]``, on in the default scenes) the
 attitude error is arcseconds and ``lidar_assessed_placement_corrected`` (the Lidar cells with
 the truth moved by the navigation position error, no fit to anything) scores the same as the
 registered view: it is the detection in the navigation frame, the frame in which the chosen site

@@ -8,7 +8,7 @@ NEES lies inside its two-sided 95 % chi-square band (and the share above it: ove
 per altitude band the root-mean-square of error / sigma for each axis of position, velocity and
 attitude (1 for a consistent filter; the diagonal sigmas only, so cross-correlations are ignored
 there, unlike the NEES). The pooled line gives the worst and median touchdown errors and how many
-runs keep the NEES in band for at least ``--min-in-band`` (0.8, issue 6's target) of the flight.
+runs keep the NEES in band for at least ``--min-in-band`` (default 0.8) of the flight.
 """
 from __future__ import annotations
 

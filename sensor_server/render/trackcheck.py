@@ -3,7 +3,7 @@
 A match (keypoint a in frame A, keypoint b in frame B) is *correct* when the
 terrain point seen at a (pixel ray intersected with the height field) projects
 into frame B within ``tol_px`` of b. This is the renderer's own acceptance
-check (issue 3: >= 50 correct matches between consecutive frames); the
+check (at least 50 correct matches between consecutive frames); the
 navigation filter does its own feature tracking in gnc_client.
 """
 from __future__ import annotations

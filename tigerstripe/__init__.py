@@ -14,8 +14,8 @@ import os as _os
 
 # One BLAS thread unless the user asks for more, before anything imports numpy: multi-threaded
 # BLAS sums large covariance products in a different order, so a standalone `tigerstripe land`
-# drifted from the same seed's campaign run (Dask starts its workers single-threaded) by
-# millimetres at t = 211 s and 1.5 m at touchdown; single-threaded, they agree bit for bit.
+# would drift from the same seed's campaign run (Dask starts its workers single-threaded);
+# single-threaded, they agree bit for bit.
 for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_name, "1")
 

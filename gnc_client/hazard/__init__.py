@@ -83,9 +83,7 @@ class HdaParams:
     sensor_confidence: tuple[float, float, float] = (1.0, 1.0, 1.0)  # lidar, camera, thermal
     science_radius_m: float = 300.0
     # Keep-out margin around flagged hazards (RULES.md "Hazard margin"): the Lidar's gridded
-    # residual misses block rims by about a cell, so 96 % of truly unsafe cells were flagged and
-    # the misses lay a median 0.5 m from a flag (20-run campaign, stored maps); 1.25 m with the
-    # current Lidar table gives 99.2 % detection at 19 % false alarms (RULES.md).
+    # residual misses block rims by about one 0.5 m cell, and 2.5 cells of margin flag them.
     hazard_margin_m: float = 1.25
     detect_blocks: bool = True
     reach: ReachParams = field(default_factory=ReachParams)

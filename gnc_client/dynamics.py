@@ -90,6 +90,8 @@ __all__ = [
     "T_scene_sensor",
     "sensor_motion",
     "attitude_rate_step_rad_per_s",
+    "attitude_rate_toward_rad_per_s",
+    "body_rate_command_limited_rad_per_s",
     "engine_target_N",
     "gravitational_acceleration_m_per_s2",
     "gravity_gradient_per_s2",
@@ -267,9 +269,13 @@ class VehicleParams:
     attitude_accel_max_deg_per_s2: float = math.inf
     attitude_gain_per_s: float = 2.0
     heading_scene: tuple[float, float, float] = (1.0, 0.0, 0.0)
+    # engine gain: the engine produces thrust_scale times its throttle target (1: as commanded)
+    thrust_scale: float = 1.0
 
     def __post_init__(self) -> None:
         o = "VehicleParams"
+        if not 0.5 <= _finite(o, "thrust_scale", self.thrust_scale) <= 1.5:
+            raise ValueError(f"{o}.thrust_scale must be in [0.5, 1.5], got {self.thrust_scale!r}")
         for name in ("dry_mass_kg", "wet_mass_kg", "isp_s", "thrust_max_N",
                      "attitude_rate_max_deg_per_s", "attitude_gain_per_s"):
             if not _finite(o, name, getattr(self, name)) > 0:
@@ -406,10 +412,10 @@ def sensor_motion(state: TruthState, T_body_sensor) -> dict[str, np.ndarray]:
 
 
 def engine_target_N(command_magnitude_N: float, engine_on: bool, vehicle: VehicleParams) -> float:
-    """Throttle target: the command clamped to [min, max] when on, 0 when off."""
+    """Throttle target: the command clamped to [min, max] (times the engine gain) when on, 0 when off."""
     if not engine_on:
         return 0.0
-    return float(min(max(command_magnitude_N, vehicle.thrust_min_N), vehicle.thrust_max_N))
+    return float(min(max(command_magnitude_N, vehicle.thrust_min_N), vehicle.thrust_max_N)) * vehicle.thrust_scale
 
 
 def throttle_response_N(thrust0_N: float, target_N: float, time_constant_s: float, t_s) -> np.ndarray | float:
@@ -430,13 +436,22 @@ def attitude_rate_step_rad_per_s(
     single step never overshoots. The change from the present rate is then
     limited to a_max dt. ``thrust_direction_scene=None`` holds the attitude.
     """
+    if thrust_direction_scene is None:
+        return attitude_rate_toward_rad_per_s(attitude_wxyz, angular_velocity_rad_per_s, None, vehicle, dt_s)
+    q_des = attitude_from_axis_and_heading(thrust_direction_scene, vehicle.heading_scene)
+    return attitude_rate_toward_rad_per_s(attitude_wxyz, angular_velocity_rad_per_s, q_des, vehicle, dt_s)
+
+
+def attitude_rate_toward_rad_per_s(attitude_wxyz, angular_velocity_rad_per_s, attitude_target_wxyz,
+                                   vehicle: VehicleParams, dt_s: float) -> np.ndarray:
+    """Body rate the ACS holds over the next step toward the attitude ``attitude_target_wxyz``
+    (q_scene_body; None holds the attitude), limited as :func:`attitude_rate_step_rad_per_s` says."""
     omega = np.asarray(angular_velocity_rad_per_s, dtype=float)
     q = np.asarray(attitude_wxyz, dtype=float)
-    if thrust_direction_scene is None:
+    if attitude_target_wxyz is None:
         err = np.zeros(3)
     else:
-        q_des = attitude_from_axis_and_heading(thrust_direction_scene, vehicle.heading_scene)
-        err = quat_to_rotvec(quat_multiply(quat_conjugate(q), q_des))
+        err = quat_to_rotvec(quat_multiply(quat_conjugate(q), np.asarray(attitude_target_wxyz, dtype=float)))
     angle = math.sqrt(float(err @ err))
     a_max = vehicle.attitude_accel_max_rad_per_s2
     rate = min(vehicle.attitude_rate_max_rad_per_s, vehicle.attitude_gain_per_s * angle, angle / dt_s)
@@ -446,6 +461,23 @@ def attitude_rate_step_rad_per_s(
         half = 0.5 * a_max * dt_s
         rate = min(rate, math.sqrt(half * half + 2.0 * a_max * angle) - half)
     cmd = err * (rate / angle) if angle > 0.0 else np.zeros(3)
+    return _rate_change_limited(omega, cmd, a_max, dt_s)
+
+
+def body_rate_command_limited_rad_per_s(angular_velocity_rad_per_s, rate_command_body_rad_per_s,
+                                        vehicle: VehicleParams, dt_s: float) -> np.ndarray:
+    """Body rate the ACS holds over the next step for a commanded body rate (relative to the
+    scene frame, body axes): the command capped at ``attitude_rate_max`` and reached within the
+    acceleration limit."""
+    omega = np.asarray(angular_velocity_rad_per_s, dtype=float)
+    cmd = np.asarray(rate_command_body_rad_per_s, dtype=float).reshape(3)
+    n = math.sqrt(float(cmd @ cmd))
+    if n > vehicle.attitude_rate_max_rad_per_s:
+        cmd = cmd * (vehicle.attitude_rate_max_rad_per_s / n)
+    return _rate_change_limited(omega, cmd, vehicle.attitude_accel_max_rad_per_s2, dt_s)
+
+
+def _rate_change_limited(omega: np.ndarray, cmd: np.ndarray, a_max: float, dt_s: float) -> np.ndarray:
     delta = cmd - omega
     if math.isfinite(a_max):
         dn = math.sqrt(float(delta @ delta))
@@ -497,8 +529,12 @@ def translational_jacobian(position_m, velocity_m_per_s, mass_kg, thrust_scene_N
 
 
 def rk4_step(state: TruthState, thrust_scene_N, dt_s: float, params: DynamicsParams,
-             engine_on: bool | None = None) -> TruthState:
-    """Advance the truth by ``dt_s`` under a scene-frame thrust command (see module doc)."""
+             engine_on: bool | None = None, body_rate_rad_per_s=None) -> TruthState:
+    """Advance the truth by ``dt_s`` under a scene-frame thrust command (see module doc).
+
+    ``body_rate_rad_per_s``: the body rate the ACS holds over this step, when the caller has
+    chosen it (an attitude or rate command); None points the thrust axis along the command.
+    """
     if not dt_s > 0.0:
         raise ValueError(f"dt_s must be > 0, got {dt_s!r}")
     vehicle, gravity = params.vehicle, params.gravity
@@ -506,8 +542,11 @@ def rk4_step(state: TruthState, thrust_scene_N, dt_s: float, params: DynamicsPar
     mag = math.sqrt(float(cmd @ cmd))
     on = _engine_lit(state, mag, engine_on, vehicle)
     direction = cmd / mag if mag > 0.0 else None
-    omega = attitude_rate_step_rad_per_s(state.attitude_wxyz, state.angular_velocity_rad_per_s,
-                                         direction, vehicle, dt_s)
+    if body_rate_rad_per_s is None:
+        omega = attitude_rate_step_rad_per_s(state.attitude_wxyz, state.angular_velocity_rad_per_s,
+                                             direction, vehicle, dt_s)
+    else:
+        omega = np.asarray(body_rate_rad_per_s, dtype=float).reshape(3)
 
     tau = np.array([0.0, 0.5 * dt_s, dt_s])
     if on:

@@ -46,7 +46,7 @@ from scenes.seeding import subsystem_rng
 from . import hazard as hda
 from .client import RemoteError, SensorClient, TruthClient
 from .control import Controller, ControllerParams, ReferenceTrajectory, terminal_gate_point_m
-from .dynamics import DynamicsParams, GravityModel, ThrustCommand, TruthDynamics, TruthState, VehicleParams
+from .dynamics import DynamicsParams, GravityModel, ThrustCommand, TruthDynamics, TruthState
 from .dynamics import mean_thrust_over_step_N
 from .dynamics import T_scene_sensor as truth_T_scene_sensor
 from .dynamics import sensor_motion as truth_sensor_motion
@@ -55,6 +55,8 @@ from .guidance import GfoldPlanner, GfoldProblem
 from .imu import Imu, ImuParams
 from .nav_block import NavigationBlock
 from .navigation.geometry import so3_log
+from .truth.score import touchdown_truth, verdict
+from .truth.vehicle import draw_vehicle, nominal_vehicle
 from .star_tracker import StarTracker, StarTrackerParams
 from .recorder import RunRecorder
 
@@ -207,13 +209,14 @@ class LandingSimulation:
         self.meta = link.truth.scene()
         approach = np.asarray(self.meta["target_m"][:2], float) - np.asarray(s.initial_state.position_m[:2], float)
         heading = (approach[0], approach[1], 0.0) if np.linalg.norm(approach) > 1.0 else (1.0, 0.0, 0.0)
-        self.vehicle = VehicleParams(
-            dry_mass_kg=L.dry_mass_kg, wet_mass_kg=L.wet_mass_kg, isp_s=L.isp_s, thrust_min_N=L.thrust_min_N,
-            thrust_max_N=L.thrust_max_N, cant_deg=L.cant_deg, throttle_time_constant_s=L.throttle_time_constant_s,
-            misalignment_deg=L.misalignment_deg, attitude_rate_max_deg_per_s=L.attitude_rate_max_deg_per_s,
-            heading_scene=heading)
+        # The vehicle the flight software believes (guidance, control, mass estimate) and the real
+        # one of this run (dynamics, IMU, sensor mounts), drawn from [lander.dispersion].
+        self.vehicle = nominal_vehicle(L, heading)
+        draw = draw_vehicle(self.vehicle, L.dispersion, subsystem_rng(self.seed, "plant.vehicle"), CAPTURE_SENSORS)
+        self.truth_vehicle = draw.vehicle
+        self.true_mount_rotation = {n: R for n, R in draw.mount_rotation.items() if not np.array_equal(R, np.eye(3))}
         self.gravity = GravityModel.from_site(s.site_frame)
-        self.dynamics = TruthDynamics(DynamicsParams(self.vehicle, self.gravity))
+        self.dynamics = TruthDynamics(DynamicsParams(self.truth_vehicle, self.gravity))
         self.controller_params = ControllerParams.from_scene(s)
         self.planner = GfoldPlanner()
         self.dt_s = s.simulation.dt_s
@@ -264,12 +267,14 @@ class LandingSimulation:
         ini = s.initial_state
         p0 = np.asarray(ini.position_m) + rng.normal(size=3) * np.asarray(ini.position_sigma_m)
         v0 = np.asarray(ini.velocity_m_per_s) + rng.normal(size=3) * np.asarray(ini.velocity_sigma_m_per_s)
-        hover_N = self.vehicle.wet_mass_kg * float(np.linalg.norm(self.gravity_at(p0)))
-        truth = TruthState.upright(ini.t_s, p0, v0, self.vehicle.wet_mass_kg,
-                                   thrust_N=min(max(hover_N, self.vehicle.thrust_min_N), self.vehicle.thrust_max_N),
-                                   heading_scene=self.vehicle.heading_scene)
+        tv = self.truth_vehicle
+        hover_N = tv.wet_mass_kg * float(np.linalg.norm(self.gravity_at(p0)))
+        truth = TruthState.upright(ini.t_s, p0, v0, tv.wet_mass_kg,
+                                   thrust_N=min(max(hover_N, tv.thrust_min_N), tv.thrust_max_N),
+                                   heading_scene=tv.heading_scene)
         self.dynamics.reset(truth)
-        self.imu = Imu(ImuParams.from_scene(s.sensors.imu), self.vehicle, self.gravity, subsystem_rng(self.seed, "imu"))
+        self.imu = Imu(ImuParams.from_scene(s.sensors.imu), self.truth_vehicle, self.gravity,
+                       subsystem_rng(self.seed, "imu"))
         self.star_tracker = (StarTracker(StarTrackerParams.from_scene(s.sensors.star_tracker),
                                          subsystem_rng(self.seed, "star_tracker"))
                              if s.sensors.star_tracker.enabled else None)
@@ -400,7 +405,7 @@ class LandingSimulation:
             if not sensor.enabled:
                 continue
             st.next_capture_t_s[name] = st.t_s + 1.0 / sensor.rate_hz
-            T = truth_T_scene_sensor(st.truth, self.mounts.T_body_sensor[name])
+            T = self._true_T_scene_sensor(name, self.mounts.T_body_sensor[name])
             st.request_id += 1
             try:
                 motion = {}
@@ -420,6 +425,16 @@ class LandingSimulation:
                 self._lidar_clouds.append(transform_points(T, np.asarray(frame.points_m, dtype=float)))
                 del self._lidar_clouds[:-5]
             self._keep_samples(name, frame)
+
+    def _true_T_scene_sensor(self, name: str, T_body_sensor_nominal: np.ndarray) -> np.ndarray:
+        """Where sensor ``name`` truly looks from: the true body pose, and the mount (or the
+        gimbal's commanded pointing) turned by the run's mounting error ([lander.dispersion])."""
+        R_err = self.true_mount_rotation.get(name)
+        if R_err is None:
+            return truth_T_scene_sensor(self.state.truth, T_body_sensor_nominal)
+        T = np.array(T_body_sensor_nominal, dtype=float)
+        T[:3, :3] = R_err @ T[:3, :3]
+        return truth_T_scene_sensor(self.state.truth, T)
 
     def _keep_samples(self, name: str, frame) -> None:
         rec = self.recorder
@@ -560,7 +575,7 @@ class LandingSimulation:
             # a sub-beam offset of the gimbal (ALHAT's HDS mosaics its flash-Lidar frames the same way)
             T_body_gimbal = T_body_aimed.copy()
             T_body_gimbal[:3, :3] = T_body_aimed[:3, :3] @ _rotation_about_x_then_y(*offset_rad)
-            T_true = truth_T_scene_sensor(st.truth, T_body_gimbal)
+            T_true = self._true_T_scene_sensor("lidar", T_body_gimbal)
             st.request_id += 1
             try:
                 with _Timer(st, "sensor.lidar_hda"):
@@ -621,7 +636,8 @@ class LandingSimulation:
             st.request_id += 1
             try:
                 with _Timer(st, f"sensor.{name}_hda"):
-                    frame = self.link.capture(name, st.request_id, st.t_s, truth_T_scene_sensor(st.truth, T_body_gimbal))
+                    frame = self.link.capture(name, st.request_id, st.t_s,
+                                              self._true_T_scene_sensor(name, T_body_gimbal))
             except RemoteError as exc:
                 self.event("dropout", sensor=f"{name}_hda", reason=f"server error {exc.code}: {exc.message}")
                 continue
@@ -715,7 +731,7 @@ class LandingSimulation:
             if cmd.phase != st.phase:
                 self.event("phase", phase=cmd.phase)
                 st.phase = cmd.phase
-        if st.truth.mass_kg <= self.vehicle.dry_mass_kg + 1e-6:
+        if st.truth.mass_kg <= self.truth_vehicle.dry_mass_kg + 1e-6:
             command = ThrustCommand(np.zeros(3), False)
             if st.failure_reason is None:
                 st.failure_reason = "fuel exhausted"
@@ -735,7 +751,7 @@ class LandingSimulation:
         w_sum = np.zeros(3)
         with _Timer(st, "imu"):
             # each sample sees the mean thrust of its own period (an accelerometer integrates)
-            thrust_N = mean_thrust_over_step_N(truth_before, command.thrust_scene_N, dt, self.vehicle, n_imu,
+            thrust_N = mean_thrust_over_step_N(truth_before, command.thrust_scene_N, dt, self.truth_vehicle, n_imu,
                                                command.engine_on)
             for k in range(n_imu):
                 sample = self.imu.sample(dataclasses.replace(st.truth, thrust_N=float(thrust_N[k])))
@@ -850,7 +866,7 @@ class LandingSimulation:
             touchdown_from_chosen_ground_m=(None if st.chosen_ground_xy_m is None else
                                             float(np.hypot(*(t.position_m[:2] - st.chosen_ground_xy_m)))),
             site_shift_m=st.site_shift_m.tolist(),
-            fuel_used_kg=float(self.vehicle.wet_mass_kg - t.mass_kg),
+            fuel_used_kg=float(self.truth_vehicle.wet_mass_kg - t.mass_kg),
             nav_position_error_at_touchdown_m=float(np.linalg.norm(est.position_m - t.position_m)),
             nav_velocity_error_at_touchdown_m_per_s=float(np.linalg.norm(est.velocity_m_per_s - v)),
             retargets=st.retargets, replans=st.replans, sim_time_s=float(st.t_s - s.initial_state.t_s),
@@ -869,48 +885,12 @@ class LandingSimulation:
             if td is not None:
                 out["touchdown_slope_deg"] = math.degrees(td["slope_rad"])
                 out["touchdown_on_hazard"] = td["on_hazard"]
-        R = s.requirements
-        reasons = []
-        if not st.landed:
-            reasons.append(st.failure_reason or "did not land")
-        else:
-            # The mission's requirement is about the science site: the nominal target, not the
-            # self-chosen final one (landing_error_m, a precision figure, is small by construction).
-            if out["distance_to_nominal_m"] > R.landing_radius_m:
-                reasons.append(f"landed {out['distance_to_nominal_m']:.1f} m from the nominal target, "
-                               f"over {R.landing_radius_m} m")
-            if vert > R.touchdown_vertical_speed_max_m_per_s:
-                reasons.append(f"vertical speed {vert:.2f} m/s over {R.touchdown_vertical_speed_max_m_per_s}")
-            if horiz > R.touchdown_horizontal_speed_max_m_per_s:
-                reasons.append(f"horizontal speed {horiz:.2f} m/s over {R.touchdown_horizontal_speed_max_m_per_s}")
-            if out["touchdown_on_hazard"]:
-                reasons.append("touched down on a hazard")
-            if out["touchdown_on_hazard"] is None:
-                reasons.append("touchdown safety unknown")
+        reasons = verdict(st.landed, st.failure_reason, out["distance_to_nominal_m"], vert, horiz,
+                          out["touchdown_on_hazard"], s.requirements)
         out["success"] = not reasons
         if reasons and out["failure_reason"] is None:
             out["failure_reason"] = "; ".join(reasons)
         return out
-
-
-def touchdown_truth(truth: TruthClient, position_m, footprint_radius_m: float) -> dict | None:
-    """Ground truth at the touchdown point, from the truth socket (scoring only).
-
-    The ground-truth hazard mask already folds the footprint in (slope of the
-    plane over the footprint, rocks or steps over the clearance), so the cell
-    under the lander's centre decides.
-    """
-    size = 4.0 * footprint_radius_m
-    try:
-        patch = truth.hazard_patch([float(position_m[0]), float(position_m[1])], size)
-    except (RemoteError, ValueError):
-        return None
-    mask = np.asarray(patch.mask)
-    slope = np.asarray(patch.slope_rad)
-    ny, nx = mask.shape
-    j = int(np.clip((position_m[0] - patch.origin_m[0]) / patch.cell_m, 0, nx - 1))
-    i = int(np.clip((position_m[1] - patch.origin_m[1]) / patch.cell_m, 0, ny - 1))
-    return {"slope_rad": float(slope[i, j]), "on_hazard": bool(mask[i, j]), "cell_m": float(patch.cell_m)}
 
 
 def versions() -> dict:

@@ -198,6 +198,21 @@ class Illumination:
 
 
 @dataclass(frozen=True)
+class LanderDispersion:
+    """How the real vehicle of a run differs from the nominal one the flight software believes
+    (1-sigma, drawn once per run from the run seed; all zero: the vehicle is as specified)."""
+
+    wet_mass_sigma_kg: float = spec(0.0, lo=0.0, hi=1e5, doc="true propellant load (wet mass) about the nominal")
+    thrust_scale_sigma: float = spec(0.0, lo=0.0, hi=0.2,
+                                     doc="engine gain: the engine produces (1 + b) times the commanded thrust")
+    isp_sigma_s: float = spec(0.0, lo=0.0, hi=100.0, doc="true specific impulse about the nominal")
+    misalignment_sigma_deg: float = spec(0.0, lo=0.0, hi=5.0,
+                                         doc="thrust-line tilt from body +z, in a random azimuth")
+    mount_tilt_sigma_deg: float = spec(0.0, lo=0.0, hi=5.0,
+                                       doc="each camera, thermal camera and Lidar mount's pointing error")
+
+
+@dataclass(frozen=True)
 class Lander:
     dry_mass_kg: float = spec(lo=1.0, hi=1e6)
     wet_mass_kg: float = spec(lo=1.0, hi=1e6)
@@ -212,6 +227,7 @@ class Lander:
     footprint_radius_m: float = spec(2.0, lo=0.1, hi=50.0, doc="radius of the landing-gear footprint")
     tipover_slope_deg: float = spec(12.0, lo=0.5, hi=60.0, doc="slope at which the lander tips over")
     clearance_m: float = spec(0.4, lo=0.01, hi=10.0, doc="height of the lowest point above the pads")
+    dispersion: LanderDispersion = spec(LanderDispersion(), doc="the real vehicle against the nominal ([lander.dispersion])")
 
 
 @dataclass(frozen=True)

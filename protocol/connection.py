@@ -14,6 +14,7 @@ States:
     client: IDLE --send(Hello)--> HELLO_SENT --HelloReply--> READY
                                   HELLO_SENT --ErrorReply--> IDLE
     server: AWAIT_HELLO --good Hello--> READY (the next message sent must be the HelloReply)
+            AWAIT_HELLO --any other op, or a frame over hello_max_frame_bytes--> BROKEN
     both:   any --peer EOF--> CLOSED;  any --ProtocolError--> BROKEN
 """
 from __future__ import annotations
@@ -37,6 +38,9 @@ from .messages import (
     Message,
     peek_id,
 )
+
+#: Largest frame a server accepts before the hello (a hello is a few hundred bytes).
+HELLO_MAX_FRAME_BYTES = 64 * 1024
 
 
 class Role(str, enum.Enum):
@@ -81,10 +85,12 @@ class Connection:
         accepts every request op.
     token: server side, the token every hello must carry (None: no token).
     max_frame_bytes: largest payload accepted from the peer.
+    hello_max_frame_bytes: server side, the largest payload accepted before the
+        hello is accepted (so an unauthenticated peer cannot make it buffer much).
     """
 
     def __init__(self, role: Role, *, sensor: str | None = None, token: str | None = None,
-                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES):
+                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, hello_max_frame_bytes: int = HELLO_MAX_FRAME_BYTES):
         self.role = Role(role)
         if sensor is not None and sensor not in SENSOR_OPS:
             raise ValueError(f"sensor must be one of {', '.join(SENSOR_OPS)} or None, got {sensor!r}")
@@ -93,14 +99,36 @@ class Connection:
         self.sensor = sensor
         self._token = token
         self._decoder = FrameDecoder(max_frame_bytes)
+        self._max_frame_bytes = max_frame_bytes
+        if self.role is Role.SERVER and hello_max_frame_bytes < max_frame_bytes:
+            self._decoder.max_frame_bytes = hello_max_frame_bytes
+            self._decoder.limit_note = "before hello"
         self._eof = False
         self._hello_reply_due = False
+        #: Server side: the run_seed of the accepted hello (None when it carried none).
+        self.run_seed: int | None = None
         self.state = State.IDLE if self.role is Role.CLIENT else State.AWAIT_HELLO
 
     @property
     def buffered_bytes(self) -> int:
         """Bytes received but not yet returned as an event (a partial frame)."""
         return self._decoder.buffered
+
+    @property
+    def frames_received(self) -> int:
+        """Complete frames cut from the stream so far."""
+        return self._decoder.frames
+
+    def announced_frame_bytes(self) -> int | None:
+        """Payload length announced by the frame being received (None before its 4 header bytes).
+
+        Raises ProtocolError(frame_too_large) at once for a header over the limit.
+        """
+        try:
+            return self._decoder.announced()
+        except ProtocolError:
+            self.state = State.BROKEN
+            raise
 
     # ------------------------------------------------------------ receiving
     def receive_data(self, data: bytes) -> None:
@@ -144,16 +172,24 @@ class Connection:
     def _server_event(self, d: dict) -> Message:
         rid = peek_id(d)
         op = d.get("op")
+        if self.state is State.AWAIT_HELLO and op != "hello":
+            # Before the hello only a hello is read; anything else ends the connection (SPEC.md 6).
+            self.state = State.BROKEN
+            shown = op[:64] if isinstance(op, str) else op
+            raise ProtocolError(E.HELLO_REQUIRED, f"op {shown!r} before hello: the first request must be hello", rid)
         if not isinstance(op, str):
             raise RequestError(E.BAD_FIELD, f"op: required string field, got {op!r}", rid)
         served = SENSOR_OPS[self.sensor] if self.sensor else frozenset(REQUESTS)
         if op not in REQUESTS or op not in served:
             where = f"the {self.sensor} socket" if self.sensor else "this server"
             raise RequestError(E.UNKNOWN_OP, f"op {op[:64]!r} is not served by {where} (serves: {', '.join(sorted(served))})", rid)
-        if self.state is State.AWAIT_HELLO and op != "hello":
-            raise RequestError(E.HELLO_REQUIRED, f"op {op!r} before hello: the first request must be hello", rid)
         if self.state is State.READY and op == "hello":
             raise RequestError(E.BAD_STATE, "hello was already accepted on this connection", rid)
+        if op == "hello":
+            version = d.get("protocol")
+            if isinstance(version, int) and not isinstance(version, bool) and version != PROTOCOL_VERSION:
+                raise RequestError(E.UNSUPPORTED_VERSION,
+                                   f"protocol {version} is not supported; this server speaks protocol {PROTOCOL_VERSION}")
         msg = REQUESTS[op].from_wire(d)
         if isinstance(msg, Hello):
             if msg.protocol != PROTOCOL_VERSION:
@@ -165,6 +201,9 @@ class Connection:
                 self.state = State.BROKEN
                 raise ProtocolError(E.UNAUTHORIZED, "hello.token is missing or wrong")
             self.state = State.READY
+            self.run_seed = msg.run_seed
+            self._decoder.max_frame_bytes = self._max_frame_bytes
+            self._decoder.limit_note = ""
             self._hello_reply_due = True
         return msg
 

@@ -27,13 +27,16 @@ DECODE_ERROR = "decode_error"
 POSE_INVALID = "pose_invalid"
 INTERNAL = "internal"
 SENSOR_DISABLED = "sensor_disabled"  # capture on a sensor the scene disables (sensor_server/app.py)
+TIMEOUT = "timeout"  # no hello, an unfinished frame or an idle connection past the server's time limit
+BUSY = "busy"  # one request refused for now: the server's pending-reply budget is spent (retry later)
+OVERLOADED = "overloaded"  # a connection refused: connection limits or the buffered-request budget
 
 #: Codes after which the connection stays usable.
 RECOVERABLE_CODES = frozenset(
-    {UNSUPPORTED_VERSION, BAD_FIELD, UNKNOWN_OP, HELLO_REQUIRED, BAD_STATE, POSE_INVALID, INTERNAL, SENSOR_DISABLED}
+    {UNSUPPORTED_VERSION, BAD_FIELD, UNKNOWN_OP, BAD_STATE, POSE_INVALID, INTERNAL, SENSOR_DISABLED, BUSY}
 )
 #: Codes after which the server closes the connection.
-FATAL_CODES = frozenset({UNAUTHORIZED, FRAME_TOO_LARGE, DECODE_ERROR})
+FATAL_CODES = frozenset({HELLO_REQUIRED, UNAUTHORIZED, FRAME_TOO_LARGE, DECODE_ERROR, TIMEOUT, OVERLOADED})
 ALL_CODES = RECOVERABLE_CODES | FATAL_CODES
 
 

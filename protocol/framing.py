@@ -147,8 +147,27 @@ class FrameDecoder:
         if isinstance(max_frame_bytes, bool) or not isinstance(max_frame_bytes, int) or not 1 <= max_frame_bytes <= MAX_FRAME_LIMIT:
             raise ValueError(f"max_frame_bytes must be an int in [1, {MAX_FRAME_LIMIT}], got {max_frame_bytes!r}")
         self.max_frame_bytes = max_frame_bytes
+        #: Said after the limit in a frame_too_large message (e.g. "before hello").
+        self.limit_note = ""
         self._buf = bytearray()
         self._need: int | None = None  # payload length of the frame being read
+        self.frames = 0  # payloads returned so far
+
+    def announced(self) -> int | None:
+        """Payload length the frame being received announces, once its 4 header bytes are in (else None).
+
+        Raises ProtocolError(frame_too_large) for a header over the limit, as next_payload() does.
+        """
+        if self._need is None:
+            if len(self._buf) < HEADER.size:
+                return None
+            (n,) = HEADER.unpack_from(self._buf, 0)
+            if n > self.max_frame_bytes:
+                note = f" {self.limit_note}" if self.limit_note else ""
+                raise ProtocolError(FRAME_TOO_LARGE, f"frame announces {n} bytes, over the limit of "
+                                    f"{self.max_frame_bytes} bytes{note}")
+            self._need = n
+        return self._need
 
     def feed(self, data: bytes) -> None:
         self._buf += data
@@ -159,13 +178,8 @@ class FrameDecoder:
         return len(self._buf)
 
     def next_payload(self) -> bytes | None:
-        if self._need is None:
-            if len(self._buf) < HEADER.size:
-                return None
-            (n,) = HEADER.unpack_from(self._buf, 0)
-            if n > self.max_frame_bytes:
-                raise ProtocolError(FRAME_TOO_LARGE, f"frame announces {n} bytes, over the limit of {self.max_frame_bytes} bytes")
-            self._need = n
+        if self.announced() is None:
+            return None
         end = HEADER.size + self._need
         if len(self._buf) < end:
             return None
@@ -173,6 +187,7 @@ class FrameDecoder:
         # Deleting from the front of a bytearray is amortised O(1) in CPython.
         del self._buf[:end]
         self._need = None
+        self.frames += 1
         return payload
 
     def describe_partial(self) -> str:

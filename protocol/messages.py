@@ -40,6 +40,14 @@ MAX_STR_LEN = 4096
 MAX_NESTING = 32
 #: Largest prior_map grid side, cells (SPEC.md 5.13).
 PRIOR_MAP_MAX_CELLS = 4096
+#: Largest hazard_patch grid side the protocol lets through to a server, cells (the server MAY refuse less).
+HAZARD_PATCH_MAX_CELLS = 2**20
+#: Largest hazard_patch side, m: far beyond any map, small enough that no cell count overflows.
+HAZARD_PATCH_MAX_SIZE_M = 1.0e6
+#: Most points one heights request may carry (8 MiB of xy_m): a larger query is split by the client.
+HEIGHTS_MAX_POINTS = 2**20
+#: run_seed range in a hello (SPEC.md 5.1, 9).
+RUN_SEED_MAX = 2**63 - 1
 #: Model keys every camera/thermal hello reply carries (OpenCV pinhole, pixels).
 PINHOLE_KEYS = ("width", "height", "fx_px", "fy_px", "cx_px", "cy_px")
 _FRAME_COMMON = ("op", "id", "t_s", "frame_index", "sensor")
@@ -223,12 +231,17 @@ class Hello(Message):
     protocol: int
     client: str
     token: str | None = None
+    # Optional: keys the sensor and orbital-product noise of this connection's requests
+    # (SPEC.md 9); absent, the noise is keyed by the request id alone.
+    run_seed: int | None = None
 
     def __post_init__(self):
         _set(self, "protocol", check_int(self.op, "protocol", self.protocol, 0, 2**32 - 1))
         _set(self, "client", check_str(self.op, "client", self.client))
         if self.token is not None:
             _set(self, "token", check_str(self.op, "token", self.token))
+        if self.run_seed is not None:
+            _set(self, "run_seed", check_int(self.op, "run_seed", self.run_seed, 0, RUN_SEED_MAX))
 
 
 @dataclass(frozen=True)
@@ -268,6 +281,9 @@ class HeightsRequest(Message):
         b = check_bin(self.op, "xy_m", self.xy_m, "<f4")
         if len(b) % 8:
             raise _bad(self.op, "xy_m", "must hold float32 N x 2 (length a multiple of 8 bytes)", f"<{len(b)} bytes>")
+        if len(b) > 8 * HEIGHTS_MAX_POINTS:
+            raise _bad(self.op, "xy_m", f"must hold at most {HEIGHTS_MAX_POINTS} points (split larger queries)",
+                       f"<{len(b) // 8} points>")
         if not np.isfinite(np.frombuffer(b, "<f4")).all():
             raise _bad(self.op, "xy_m", "must be finite (no NaN or inf)", "<array with non-finite values>")
         _set(self, "xy_m", b)
@@ -305,8 +321,15 @@ class HazardPatchRequest(Message):
         _set(self, "id", check_int(self.op, "id", self.id))
         _set(self, "centre_m", check_vec(self.op, "centre_m", self.centre_m, 2))
         _set(self, "size_m", check_float(self.op, "size_m", self.size_m, positive=True))
+        if self.size_m > HAZARD_PATCH_MAX_SIZE_M:
+            raise _bad(self.op, "size_m", f"must be at most {HAZARD_PATCH_MAX_SIZE_M:g} m", self.size_m)
         if self.cell_m is not None:
-            _set(self, "cell_m", check_float(self.op, "cell_m", self.cell_m, positive=True))
+            cell = check_float(self.op, "cell_m", self.cell_m, positive=True)
+            ratio = self.size_m / cell  # inf for a denormal cell_m or a huge size_m
+            if not (math.isfinite(ratio) and ratio <= HAZARD_PATCH_MAX_CELLS):
+                raise _bad(self.op, "cell_m", f"size_m / cell_m must be at most {HAZARD_PATCH_MAX_CELLS} cells per side "
+                           f"(size_m {self.size_m:g} m)", self.cell_m)
+            _set(self, "cell_m", cell)
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,10 @@ def wire(msg) -> bytes:
     return encode_frame(msg.to_pairs())
 
 
+def wire_obj(d: dict) -> bytes:
+    return encode_frame(list(d.items()))
+
+
 def pump(conn: Connection, data: bytes):
     conn.receive_data(data)
     return conn.next_event()
@@ -39,9 +43,16 @@ def pump(conn: Connection, data: bytes):
 
 def test_server_requires_hello_first_and_only_once():
     s = Connection(Role.SERVER, sensor="camera")
-    with pytest.raises(RequestError) as e:
+    with pytest.raises(ProtocolError) as e:
         pump(s, wire(CAP))
-    assert e.value.code == E.HELLO_REQUIRED and e.value.request_id == 1 and s.state is State.AWAIT_HELLO
+    # Before the hello only a hello is read: anything else breaks the stream (the server closes it).
+    assert e.value.code == E.HELLO_REQUIRED and e.value.request_id == 1 and s.state is State.BROKEN
+    for junk in ({"op": "scene", "id": 3}, {"op": "nope"}, {"id": 4}):
+        s = Connection(Role.SERVER, sensor="camera")
+        with pytest.raises(ProtocolError) as e:
+            pump(s, wire_obj(junk))
+        assert e.value.code == E.HELLO_REQUIRED and s.state is State.BROKEN
+    s = Connection(Role.SERVER, sensor="camera")
     assert pump(s, wire(Hello(protocol=1, client="c"))) == Hello(protocol=1, client="c")
     assert s.state is State.READY
     with pytest.raises(LocalStateError):
@@ -167,3 +178,43 @@ def test_frame_limit_on_the_client():
 def test_constructor_arguments_are_checked(kw):
     with pytest.raises(ValueError):
         Connection(Role.SERVER, **kw)
+
+
+@pytest.mark.parametrize("version", [-1, 0, 2, 2**32, 2**40])
+def test_any_other_integer_protocol_is_unsupported_version(version):
+    s = Connection(Role.SERVER)
+    with pytest.raises(RequestError) as e:
+        pump(s, wire_obj({"op": "hello", "protocol": version, "client": "c"}))
+    assert e.value.code == E.UNSUPPORTED_VERSION and f"protocol {version} " in e.value.message
+    assert s.state is State.AWAIT_HELLO
+    # a non-integer protocol is still a bad field
+    with pytest.raises(RequestError) as e:
+        pump(s, wire_obj({"op": "hello", "protocol": "1", "client": "c"}))
+    assert e.value.code == E.BAD_FIELD
+
+
+def test_frames_before_hello_are_capped_small_and_the_limit_rises_after_it():
+    s = Connection(Role.SERVER, max_frame_bytes=1 << 20, hello_max_frame_bytes=1024)
+    s.receive_data(b"\x00\x00\x08\x00")  # announces 2048 bytes
+    with pytest.raises(ProtocolError) as e:
+        s.next_event()
+    assert e.value.code == E.FRAME_TOO_LARGE and "before hello" in e.value.message and s.state is State.BROKEN
+    s = Connection(Role.SERVER, max_frame_bytes=1 << 20, hello_max_frame_bytes=1024)
+    assert pump(s, wire(Hello(protocol=1, client="c", run_seed=2**63 - 1))).run_seed == 2**63 - 1
+    assert s.run_seed == 2**63 - 1
+    s.send(HELLO_REPLY)
+    big = HeightsRequest(id=5, xy_m=bytes(8 * 4096))
+    assert pump(s, wire(big)) == big
+    assert s.frames_received == 2
+
+
+def test_announced_frame_bytes_reads_the_header_only():
+    s = Connection(Role.SERVER)
+    frame = wire(Hello(protocol=1, client="c"))
+    s.receive_data(frame[:3])
+    assert s.announced_frame_bytes() is None
+    s.receive_data(frame[3:6])
+    assert s.announced_frame_bytes() == len(frame) - 4
+    assert s.next_event() is NEED_DATA
+    s.receive_data(frame[6:])
+    assert isinstance(s.next_event(), Hello)

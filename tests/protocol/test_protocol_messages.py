@@ -175,3 +175,40 @@ def test_frame_round_trip_is_exact(h, w, dtype, index, seed):
     back = REPLIES["frame"].from_wire(decode_payload(enc[4:]))
     assert back == msg and back.frame_index == index
     np.testing.assert_array_equal(np.frombuffer(back.fields["data"], dtype=np.dtype(dtype).newbyteorder("<")).reshape(h, w), data)
+
+
+@pytest.mark.parametrize("size_m, cell_m", [(10.0, 5e-324), (1e300, 1e-300), (1e6, 1e-3)])
+def test_hazard_patch_cell_counts_that_overflow_are_bad_fields(size_m, cell_m):
+    from protocol.messages import HazardPatchRequest
+
+    with pytest.raises(RequestError) as e:
+        HazardPatchRequest(id=1, centre_m=(0.0, 0.0), size_m=size_m, cell_m=cell_m)
+    assert e.value.code == "bad_field"
+    assert ("hazard_patch.cell_m" if size_m < 1e6 + 1 else "hazard_patch.size_m") in e.value.message
+
+
+def test_hazard_patch_size_is_bounded():
+    from protocol.messages import HazardPatchRequest
+
+    with pytest.raises(RequestError) as e:
+        HazardPatchRequest(id=1, centre_m=(0.0, 0.0), size_m=1e300)
+    assert e.value.code == "bad_field" and "hazard_patch.size_m" in e.value.message
+    assert HazardPatchRequest(id=1, centre_m=(0.0, 0.0), size_m=100.0, cell_m=0.5).cell_m == 0.5
+
+
+def test_heights_point_count_is_bounded():
+    from protocol.messages import HEIGHTS_MAX_POINTS, HeightsRequest
+
+    HeightsRequest(id=1, xy_m=bytes(8 * HEIGHTS_MAX_POINTS))
+    with pytest.raises(RequestError) as e:
+        HeightsRequest(id=1, xy_m=bytes(8 * HEIGHTS_MAX_POINTS + 8))
+    assert "at most" in e.value.message and "heights.xy_m" in e.value.message
+
+
+@pytest.mark.parametrize("seed", [-1, 2**63, 1.5, True, "3"])
+def test_hello_run_seed_must_be_a_non_negative_int63(seed):
+    from protocol.messages import Hello
+
+    with pytest.raises(RequestError) as e:
+        Hello(protocol=1, client="c", run_seed=seed)
+    assert "hello.run_seed" in e.value.message

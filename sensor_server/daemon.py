@@ -2,13 +2,24 @@
 
 IO runs on one asyncio loop; each connection has its own coroutine and write
 buffer, and waits for its own writes to drain, so a slow or dead client only
-ever stalls itself. Compute runs on one worker thread per sensor (OpenGL
-contexts belong to one thread); requests from all connections of a sensor queue
-there in arrival order, and each connection has at most one request in flight,
-so replies on a connection come back in request order. The camera worker also
-answers prior_map (the orbital products, sensor_server/orbital.py) when its
-backend has a prior_map method; it takes seconds, and captures on the camera
-socket wait behind it.
+ever stalls itself. Every wait has a limit (sensor_server/limits.py, SPEC.md 8):
+the hello, an unfinished frame, an idle connection, a reply nobody reads; so has
+every count (connections per socket, per peer, waiting for their hello) and
+every byte held on behalf of clients (partly received frames, replies being
+computed or written): beyond a limit the server answers an error and closes, or
+refuses that one request (`busy`), and never waits for room.
+
+Compute never runs on the IO loop. With workers = 1 it runs on one thread per
+lane in this process: one per sensor (OpenGL contexts belong to one thread) and
+one for prior_map, the camera's orbital products, which take seconds and so
+never queue captures behind them. With workers = N >= 2 it runs in a pool of N
+worker processes (sensor_server/pool.py), each with its own backends, so that N
+requests of one sensor are computed at once. Large frames are decoded and
+validated on a helper thread too. Each connection has at most one request in
+flight, so replies on a connection come back in request order.
+
+A hello may carry a run seed; the noise of that connection's requests is then
+keyed by (scene seed, run seed, request id) (sensor_server.service.noise_key).
 
 Entry points:
     serve(scene_path_or_backends, host, base_port, token, max_frame_bytes)  blocking, prints the ready line
@@ -17,48 +28,28 @@ Entry points:
 """
 from __future__ import annotations
 
-import argparse
 import asyncio
 import concurrent.futures
-import datetime as _dt
 import ipaddress
-import json
 import os
-import signal
 import socket
 import sys
 import threading
 import time
 import traceback
-from collections.abc import Mapping
-from pathlib import Path
+from collections.abc import Callable, Mapping
 from typing import Any, TextIO
-
-import numpy as np
 
 from protocol import errors as E
 from protocol.connection import NEED_DATA, Connection, ConnectionClosed, Role
 from protocol.errors import ProtocolError, RequestError
 from protocol.framing import DEFAULT_MAX_FRAME_BYTES, MAX_FRAME_LIMIT
-from protocol.messages import (
-    PROTOCOL_VERSION,
-    Capture,
-    ErrorReply,
-    Frame,
-    HazardPatchReply,
-    HazardPatchRequest,
-    HeightsReply,
-    HeightsRequest,
-    Hello,
-    HelloReply,
-    PriorMapReply,
-    PriorMapRequest,
-    SceneReply,
-    SceneRequest,
-    array_to_bin,
-)
+from protocol.messages import ErrorReply, Frame, Hello, HelloReply
 
 from .backends import ALL_SENSORS, check_backends
+from .limits import MIB, ByteBudget, JsonLog, PeerTable, ServerLimits
+from .pool import WorkerError, WorkerPool, lanes_of
+from .service import SERVER_NAME, BackendOutputError, Service, estimate_reply_bytes, lane_of, noise_key, set_frame_index
 
 __all__ = [
     "PORT_OFFSETS",
@@ -66,6 +57,7 @@ __all__ = [
     "Daemon",
     "DaemonThread",
     "JsonLog",
+    "ServerLimits",
     "serve",
     "start_in_thread",
     "main_serve",
@@ -79,210 +71,20 @@ __all__ = [
 
 #: Port of each sensor relative to base_port.
 PORT_OFFSETS = {"camera": 0, "thermal": 1, "lidar": 2, "truth": 3}
-SERVER_NAME = "tigerstripe-sensor-server/0.1"
 DEFAULT_BASE_PORT = 47010
-DEFAULT_SEND_TIMEOUT_S = 30.0
+DEFAULT_SEND_TIMEOUT_S = ServerLimits.send_timeout_s
 _READ_CHUNK = 256 * 1024
-_BIN_DTYPES = (np.dtype("float32"), np.dtype("uint8"), np.dtype("uint16"))
-_IMAGE_DTYPE_NAMES = {np.dtype("uint8"): "uint8", np.dtype("uint16"): "uint16", np.dtype("float32"): "float32"}
+#: A frame this large (or larger) is decoded and validated on a helper thread, not on the IO loop.
+_OFFLOAD_DECODE_BYTES = 256 * 1024
+#: After a fatal error the server half-closes and reads what the peer still sends for this long,
+#: so that its error message is not lost to a TCP reset.
+_LINGER_S = 2.0
+#: File descriptors kept for everything but client connections (logs, pipes, the scene's files).
+_FD_RESERVE = 64
 
 
-# ---------------------------------------------------------------- logging
-class JsonLog:
-    """One JSON object per line: ts, event, sensor, peer, detail. Thread-safe."""
-
-    def __init__(self, stream: TextIO | None):
-        self._stream = stream
-        self._lock = threading.Lock()
-
-    def __call__(self, event: str, sensor: str | None = None, peer: str | None = None, detail: Any = None) -> None:
-        if self._stream is None:
-            return
-        ts = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds").replace("+00:00", "Z")
-        line = json.dumps({"ts": ts, "event": event, "sensor": sensor, "peer": peer, "detail": detail}, default=str)
-        with self._lock:
-            try:
-                self._stream.write(line + "\n")
-                self._stream.flush()
-            except (OSError, ValueError):
-                pass  # a closed log stream must not take the daemon down
-
-
-# ---------------------------------------------------------------- conversions
-def _plain(value: Any, where: str) -> Any:
-    """Backend metadata -> plain msgpack data (arrays become nested lists)."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v, f"{where}.{k}") for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v, f"{where}[{i}]") for i, v in enumerate(value)]
-    return value
-
-
-def _wire_fields(fields: Mapping[str, Any], where: str) -> dict[str, Any]:
-    """Backend frame fields -> wire values: float32/uint8/uint16 arrays become little-endian bin."""
-    out: dict[str, Any] = {}
-    for key, value in fields.items():
-        if isinstance(value, np.ndarray):
-            if value.dtype.newbyteorder("=") not in _BIN_DTYPES:
-                raise TypeError(f"{where}[{key!r}] is a {value.dtype} array; only float32, uint8 and uint16 arrays travel as bin")
-            out[key] = array_to_bin(value, value.dtype.newbyteorder("<"))
-        else:
-            out[key] = _plain(value, f"{where}[{key!r}]")
-    return out
-
-
-def _frame_fields(sensor: str, raw: Mapping[str, Any]) -> dict[str, Any]:
-    """Fill in the shape fields a backend may leave out (width, height, dtype, channels, count)."""
-    if not isinstance(raw, Mapping):
-        raise TypeError(f"{sensor} backend capture() returned {type(raw).__name__}, expected a dict of frame fields")
-    f = dict(raw)
-    if sensor in ("camera", "thermal"):
-        data = f.get("data")
-        if isinstance(data, np.ndarray):
-            if data.ndim not in (2, 3):
-                raise TypeError(f"{sensor} data must be (H, W) or (H, W, C), got shape {data.shape}")
-            f.setdefault("height", int(data.shape[0]))
-            f.setdefault("width", int(data.shape[1]))
-            if data.ndim == 3 and data.shape[2] != 1:
-                f.setdefault("channels", int(data.shape[2]))
-            if data.dtype.newbyteorder("=") in _IMAGE_DTYPE_NAMES:
-                f.setdefault("dtype", _IMAGE_DTYPE_NAMES[data.dtype.newbyteorder("=")])
-    elif sensor == "lidar":
-        pts = f.get("points_m")
-        if isinstance(pts, np.ndarray):
-            if pts.ndim != 2 or pts.shape[1] != 3:
-                raise TypeError(f"lidar points_m must be (N, 3), got shape {pts.shape}")
-            f.setdefault("count", int(pts.shape[0]))
-        ranges = f.get("ranges_m")
-        if isinstance(ranges, np.ndarray):
-            if ranges.ndim != 2:
-                raise TypeError(f"lidar ranges_m must be (H, W), got shape {ranges.shape}")
-            f.setdefault("height", int(ranges.shape[0]))
-            f.setdefault("width", int(ranges.shape[1]))
-    return _wire_fields(f, f"{sensor} frame")
-
-
-# ---------------------------------------------------------------- per-sensor service
-class _Service:
-    """One sensor: its backend, its worker thread, its frame counter."""
-
-    def __init__(self, sensor: str, backend: Any, log: JsonLog):
-        self.sensor = sensor
-        self.backend = backend
-        self.log = log
-        self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"ts-{sensor}")
-        self.frame_index = 0  # touched only by the worker thread
-        self.hello_reply: HelloReply | None = None
-
-    def build_hello(self) -> HelloReply:
-        try:
-            model = _plain(self.backend.model(), f"{self.sensor}.model")
-            return HelloReply(protocol=PROTOCOL_VERSION, sensor=self.sensor, server=SERVER_NAME, model=model)
-        except RequestError as exc:
-            raise ValueError(f"{self.sensor} backend model() is invalid: {exc.message}") from None
-
-    def handle(self, conn: Connection, msg: Any) -> bytes:
-        """Worker thread: compute the reply to msg and return its bytes."""
-        reply = self._reply(msg)
-        # The connection's coroutine is suspended awaiting this job, so using it here is race-free.
-        return conn.send(reply)
-
-    def _reply(self, msg: Any):
-        b = self.backend
-        rid = msg.id
-        if isinstance(msg, Capture):
-            motion = {name: np.array(v, dtype=np.float64) for name in ("velocity_m_per_s", "angular_rate_rad_per_s")
-                      if (v := getattr(msg, name)) is not None}
-            # Only a backend that models motion over its frame takes the fields (the scanning
-            # Lidar); camera frames are instantaneous and ignore them (SPEC 5.3).
-            if not getattr(b, "models_motion", False):
-                motion = {}
-            raw = b.capture(msg.t_s, np.array(msg.position_m, dtype=np.float64),
-                            np.array(msg.attitude_wxyz, dtype=np.float64), rid, **motion)
-            stage = "frame"
-            try:
-                fields = _frame_fields(self.sensor, raw)
-                reply = Frame(id=rid, t_s=msg.t_s, frame_index=self.frame_index, sensor=self.sensor, fields=fields)
-            except (RequestError, TypeError) as exc:
-                raise _BackendOutputError(f"{self.sensor} backend returned an invalid {stage}: {exc}") from None
-            self.frame_index += 1
-            return reply
-        if isinstance(msg, HeightsRequest):
-            xy = msg.xy_array().astype(np.float64)
-            z = np.asarray(b.heights(xy))
-            if z.shape != (xy.shape[0],):
-                raise _BackendOutputError(f"truth backend heights() returned shape {z.shape}, expected ({xy.shape[0]},)")
-            return HeightsReply(id=rid, z_m=array_to_bin(z, "<f4"))
-        if isinstance(msg, SceneRequest):
-            md = _plain(b.scene_metadata(), "scene_metadata")
-            known = ("target_m", "plume_sources_m", "extent_m", "sun_direction_scene", "levels", "lander_footprint")
-            try:
-                missing = [k for k in known if k not in md]
-                if missing:
-                    raise TypeError(f"missing keys {missing}")
-                return SceneReply(id=rid, **{k: md[k] for k in known},
-                                  extras={k: v for k, v in md.items() if k not in known and k not in ("op", "id")})
-            except (RequestError, TypeError) as exc:
-                raise _BackendOutputError(f"truth backend scene_metadata() is invalid: {exc}") from None
-        if isinstance(msg, HazardPatchRequest):
-            d = b.hazard_patch(np.array(msg.centre_m, dtype=np.float64), msg.size_m, msg.cell_m)
-            try:
-                d = dict(d)
-                mask = np.asarray(d.pop("mask"))
-                slope = np.asarray(d.pop("slope_rad"), dtype=np.float32)
-                if mask.ndim != 2 or slope.shape != mask.shape:
-                    raise TypeError(f"mask {mask.shape} and slope_rad {slope.shape} must be the same (H, W)")
-                origin = d.pop("origin_m")
-                cell = d.pop("cell_m")
-                d.pop("width", None)
-                d.pop("height", None)
-                return HazardPatchReply(id=rid, origin_m=_plain(origin, "origin_m"), cell_m=_plain(cell, "cell_m"),
-                                        width=mask.shape[1], height=mask.shape[0],
-                                        mask=array_to_bin(mask, "<u1"), slope_rad=array_to_bin(slope, "<f4"),
-                                        extras=_wire_fields(d, "hazard_patch"))
-            except (RequestError, TypeError, KeyError) as exc:
-                raise _BackendOutputError(f"truth backend hazard_patch() returned an invalid patch: {exc!r}") from None
-        if isinstance(msg, PriorMapRequest):
-            return self._prior_map(msg)
-        raise RequestError(E.UNKNOWN_OP, f"op {msg.op!r} is not served by the {self.sensor} socket", rid)
-
-    def _prior_map(self, msg: PriorMapRequest) -> PriorMapReply:
-        fn = getattr(self.backend, "prior_map", None)
-        if not callable(fn):
-            raise RequestError(E.UNKNOWN_OP, f"op 'prior_map': this {self.sensor} backend "
-                               f"({type(self.backend).__name__}) carries no orbital products", msg.id)
-        d = fn(np.array(msg.centre_m, dtype=np.float64), msg.extent_m, msg.spacing_m,
-               msg.sun_azimuth_deg, msg.sun_elevation_deg, msg.id)
-        try:
-            d = dict(d)
-            image = np.asarray(d.pop("image"), dtype=np.float32)
-            dem = np.asarray(d.pop("dem_m"), dtype=np.float32)
-            if image.ndim != 2 or dem.shape != image.shape:
-                raise TypeError(f"image {image.shape} and dem_m {dem.shape} must be the same (H, W)")
-            origin, spacing = d.pop("origin_m"), d.pop("spacing_m")
-            sigma, sun = d.pop("dem_sigma_m"), d.pop("sun_direction_scene")
-            d.pop("width", None)
-            d.pop("height", None)
-            return PriorMapReply(id=msg.id, origin_m=_plain(origin, "origin_m"), spacing_m=_plain(spacing, "spacing_m"),
-                                 width=image.shape[1], height=image.shape[0], image=array_to_bin(image, "<f4"),
-                                 dem_m=array_to_bin(dem, "<f4"), dem_sigma_m=_plain(sigma, "dem_sigma_m"),
-                                 sun_direction_scene=_plain(sun, "sun_direction_scene"),
-                                 extras=_wire_fields(d, "prior_map"))
-        except (RequestError, TypeError, KeyError) as exc:
-            raise _BackendOutputError(f"{self.sensor} backend prior_map() returned invalid products: {exc!r}") from None
-
-    def close_backend(self) -> None:
-        close = getattr(self.backend, "close", None)
-        if callable(close):
-            close()
-
-
-class _BackendOutputError(Exception):
-    """The backend answered, but with something the protocol cannot carry."""
+class _Timeout(Exception):
+    """A connection ran past one of its time limits; the message says which."""
 
 
 # ---------------------------------------------------------------- address checks
@@ -333,23 +135,63 @@ def format_ready_line(addresses: Mapping[str, tuple[str, int]]) -> str:
     return "ready " + " ".join(parts)
 
 
+
+
 # ---------------------------------------------------------------- the daemon
 class Daemon:
-    """The socket layer. Construct (validates everything), then `await start()`, ..., `await close()`."""
+    """The socket layer. Construct (validates everything), then `await start()`, ..., `await close()`.
 
-    def __init__(self, backends: Mapping[str, Any], host: str = "127.0.0.1", base_port: int = DEFAULT_BASE_PORT,
-                 token: str | None = None, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, *,
-                 log_stream: TextIO | None = None, send_timeout_s: float = DEFAULT_SEND_TIMEOUT_S):
-        check_listen_args(host, base_port, token, max_frame_bytes, send_timeout_s)
-        self.backends = check_backends(backends)
+    backends: {sensor: backend} computed in this process (workers must be 1), or None with
+    backend_factory: a picklable () -> {sensor: backend}, called in this process (workers = 1)
+    or in each of `workers` worker processes. limits: ServerLimits (send_timeout_s, when
+    given, overrides its send_timeout_s).
+    """
+
+    def __init__(self, backends: Mapping[str, Any] | None = None, host: str = "127.0.0.1",
+                 base_port: int = DEFAULT_BASE_PORT, token: str | None = None,
+                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, *, log_stream: TextIO | None = None,
+                 send_timeout_s: float | None = None, limits: ServerLimits | None = None, workers: int = 1,
+                 backend_factory: Callable[[], Mapping[str, Any]] | None = None):
+        limits = ServerLimits() if limits is None else limits
+        if not isinstance(limits, ServerLimits):
+            raise ValueError(f"limits must be a ServerLimits, got {type(limits).__name__}")
+        if send_timeout_s is not None:
+            check_listen_args(host, base_port, token, max_frame_bytes, send_timeout_s)
+            limits = _replace(limits, send_timeout_s=float(send_timeout_s))
+        check_listen_args(host, base_port, token, max_frame_bytes, limits.send_timeout_s)
+        if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 64:
+            raise ValueError(f"workers must be an int in [1, 64], got {workers!r}")
+        if (backends is None) == (backend_factory is None):
+            raise ValueError("give either backends (a {sensor: backend} mapping) or backend_factory, not both or neither")
+        if workers > 1 and backend_factory is None:
+            raise ValueError(f"workers = {workers} needs a backend_factory (a scene): each worker process builds "
+                             "its own backends")
         self.host = resolve_host(host)
         self.base_port = base_port
         self.token = token
         self.max_frame_bytes = max_frame_bytes
-        self.send_timeout_s = float(send_timeout_s)
+        self.limits = limits
+        self.send_timeout_s = limits.send_timeout_s
+        self.workers = workers
         self.log = JsonLog(log_stream)
         self.addresses: dict[str, tuple[str, int]] = {}
-        self._services = {s: _Service(s, b, self.log) for s, b in self.backends.items()}
+        self._pool: WorkerPool | None = None
+        self._services: dict[str, Service] = {}
+        if workers > 1:
+            self._pool = WorkerPool(backend_factory, workers, self.log)
+            self.backends: dict[str, Any] = {}
+        else:
+            self.backends = check_backends(backends if backends is not None else backend_factory())
+            self._services = {s: Service(s, b) for s, b in self.backends.items()}
+        self._lanes: dict[str, concurrent.futures.ThreadPoolExecutor] = {}
+        self._decoder = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="ts-decode")
+        self._encoder = concurrent.futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix="ts-encode")
+        self._frame_counters: dict[str, int] = {}
+        self._counter_lock = threading.Lock()
+        self.hello_replies: dict[str, HelloReply] = {}
+        self.peers = PeerTable(limits)
+        self.request_budget = ByteBudget("request", limits.request_budget_bytes)
+        self.reply_budget = ByteBudget("reply", limits.reply_budget_bytes)
         self._servers: list[asyncio.base_events.Server] = []
         self._tasks: set[asyncio.Task] = set()
         self._closed = False
@@ -357,17 +199,27 @@ class Daemon:
     # -- lifecycle
     async def start(self) -> dict[str, tuple[str, int]]:
         loop = asyncio.get_running_loop()
+        loop.set_exception_handler(self._loop_exception)
         try:
-            for sensor in ALL_SENSORS:
-                svc = self._services.get(sensor)
-                if svc is None:
-                    continue
-                svc.hello_reply = await loop.run_in_executor(svc.executor, svc.build_hello)
+            if self._pool is not None:
+                self.hello_replies = await loop.run_in_executor(None, self._pool.start)
+                self._pool.attach()
+                sensors = [s for s in ALL_SENSORS if s in self.hello_replies]
+            else:
+                for lane in lanes_of(self.backends):
+                    self._lanes[lane] = concurrent.futures.ThreadPoolExecutor(max_workers=1,
+                                                                              thread_name_prefix=f"ts-{lane}")
+                sensors = [s for s in ALL_SENSORS if s in self._services]
+                for s in sensors:
+                    self.hello_replies[s] = await loop.run_in_executor(self._lanes[s], self._services[s].build_hello)
+            self._fit_file_limit(len(sensors))
+            for sensor in sensors:
+                self._frame_counters[sensor] = 0
                 port = 0 if self.base_port == 0 else self.base_port + PORT_OFFSETS[sensor]
                 try:
                     server = await asyncio.start_server(
                         lambda r, w, s=sensor: self._on_connect(s, r, w), host=self.host, port=port,
-                        reuse_address=True)
+                        reuse_address=True, backlog=min(1024, 2 * self.limits.max_connections))
                 except OSError as exc:
                     raise ValueError(f"cannot listen for {sensor} on {_fmt_addr(self.host, port)}: {exc.strerror or exc}") from None
                 self._servers.append(server)
@@ -378,6 +230,34 @@ class Daemon:
             await self.close()
             raise
         return dict(self.addresses)
+
+    def _fit_file_limit(self, sockets: int) -> None:
+        """Raise the soft descriptor limit to what the connection caps need; shrink the caps if it cannot go so high."""
+        need = sockets * self.limits.max_connections + _FD_RESERVE
+        try:
+            import resource
+
+            soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+            if soft != resource.RLIM_INFINITY and soft < need:
+                new = need if hard == resource.RLIM_INFINITY else min(need, hard)
+                resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
+                soft = new
+        except (ImportError, ValueError, OSError):
+            return
+        if soft != resource.RLIM_INFINITY and soft < need:
+            per_socket = max(1, (soft - _FD_RESERVE) // max(1, sockets))
+            self.log("limits", None, None, {"message": f"the descriptor limit {soft} cannot hold {sockets} sockets x "
+                                            f"{self.limits.max_connections} connections; max_connections is now {per_socket}"})
+            self.limits = _replace(self.limits, max_connections=per_socket,
+                                   max_connections_per_peer=min(per_socket, self.limits.max_connections_per_peer),
+                                   max_pending_hello=min(per_socket, self.limits.max_pending_hello))
+            self.peers.limits = self.limits
+
+    def _loop_exception(self, loop: asyncio.AbstractEventLoop, context: dict) -> None:
+        # asyncio reports accept() failures (EMFILE, ENFILE, ENOBUFS) here and retries after a pause;
+        # a rate-limited line each, never a traceback per attempt.
+        exc = context.get("exception")
+        self.log("loop_error", None, None, {"message": context.get("message"), "error": repr(exc) if exc else None})
 
     def ready_line(self) -> str:
         return format_ready_line(self.addresses)
@@ -395,12 +275,18 @@ class Daemon:
         for server in self._servers:
             await server.wait_closed()
         loop = asyncio.get_running_loop()
-        for svc in self._services.values():
+        if self._pool is not None:
+            await loop.run_in_executor(None, self._pool.close)
+        for sensor, svc in self._services.items():
+            lane = self._lanes.get(sensor)
+            if lane is None:
+                continue
             try:
-                await asyncio.wrap_future(svc.executor.submit(svc.close_backend))
+                await asyncio.wrap_future(lane.submit(svc.close_backend))
             except Exception as exc:  # a failing close must not keep the others open
-                self.log("backend_close_error", svc.sensor, None, repr(exc))
-            await loop.run_in_executor(None, lambda ex=svc.executor: ex.shutdown(wait=True, cancel_futures=True))
+                self.log("backend_close_error", sensor, None, repr(exc))
+        for ex in [*self._lanes.values(), self._decoder, self._encoder]:
+            await loop.run_in_executor(None, lambda ex=ex: ex.shutdown(wait=True, cancel_futures=True))
         self.log("shutdown", None, None, None)
 
     async def run_forever(self, stop: asyncio.Event, ready_stream: TextIO | None = None) -> None:
@@ -420,88 +306,241 @@ class Daemon:
         if task is not None:  # tracked so that close() can cancel live connections
             self._tasks.add(task)
             task.add_done_callback(self._tasks.discard)
+        peer_info = writer.get_extra_info("peername")
+        host = str(peer_info[0]) if peer_info else "?"
+        peer = _fmt_addr(peer_info[0], peer_info[1]) if peer_info else "?"
         try:
-            await self._serve_connection(sensor, reader, writer)
+            refusal = self.peers.admit(sensor, host)
+            if refusal is not None:
+                code = E.UNAUTHORIZED if refusal.startswith("unauthorized") else E.OVERLOADED
+                self.log("refused", sensor, peer, {"code": code, "message": refusal})
+                err = ErrorReply(id=None, code=code, message=refusal)
+                await self._finish(reader, writer, _error_bytes(err), linger_s=0.5)
+                return
+            state = {"pending": True}
+            try:
+                await self._serve_connection(sensor, reader, writer, peer, host, state)
+            finally:
+                self.peers.leave(sensor, host, state["pending"])
         except asyncio.CancelledError:
             # Top-level task of one connection, cancelled by close(): ending quietly is the point.
             # (Re-raising makes asyncio's stream callback log a spurious traceback in 3.11.)
-            pass
+            writer.transport.abort()
 
     async def _write(self, writer: asyncio.StreamWriter, data: bytes) -> None:
         writer.write(data)
         await asyncio.wait_for(writer.drain(), self.send_timeout_s)
 
-    async def _serve_connection(self, sensor: str, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
-        svc = self._services[sensor]
-        peer_info = writer.get_extra_info("peername")
-        peer = _fmt_addr(peer_info[0], peer_info[1]) if peer_info else "?"
+    async def _finish(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, data: bytes | None,
+                      linger_s: float = _LINGER_S) -> None:
+        """Write data (an error), half-close, and read whatever the peer still sends for linger_s, then close.
+
+        Closing a socket with unread input sends a TCP reset, which can destroy the error in
+        flight; so the server says FIN first and discards the rest of the peer's frame.
+        """
+        transport = writer.transport
+        try:
+            if data:
+                writer.write(data)
+                await asyncio.wait_for(writer.drain(), min(self.send_timeout_s, 5.0))
+            if writer.can_write_eof():
+                writer.write_eof()
+            end = time.monotonic() + linger_s
+            while (remaining := end - time.monotonic()) > 0:
+                chunk = await asyncio.wait_for(reader.read(_READ_CHUNK), remaining)
+                if not chunk:
+                    break
+        except (asyncio.TimeoutError, OSError, ConnectionError, RuntimeError):
+            pass
+        finally:
+            transport.close()
+
+    async def _serve_connection(self, sensor: str, reader: asyncio.StreamReader, writer: asyncio.StreamWriter,
+                                peer: str, host: str, state: dict) -> None:
+        lim = self.limits
         conn = Connection(Role.SERVER, sensor=sensor, token=self.token, max_frame_bytes=self.max_frame_bytes)
         loop = asyncio.get_running_loop()
         log = self.log
         log("connect", sensor, peer, None)
         served = 0
         reason = "peer closed"
+        opened = last_active = time.monotonic()
+        frame_started: float | None = None
+        held = 0            # request-budget bytes reserved for the frame being received
+        held_frame = -1     # frames_received when that reservation was made
+        final: bytes | None = None  # the error to send before closing
+        abort = False
         try:
             while True:
-                data = await reader.read(_READ_CHUNK)
-                conn.receive_data(data)
+                # -- every complete frame buffered, one at a time
                 while True:
+                    before = conn.frames_received
                     try:
-                        ev = conn.next_event()
+                        if conn.buffered_bytes:
+                            if frame_started is None:
+                                frame_started = time.monotonic()
+                            n = conn.announced_frame_bytes()
+                            if n is not None and held_frame != before and n > lim.SMALL_FRAME_BYTES:
+                                if not self.request_budget.reserve(n):
+                                    raise ProtocolError(E.OVERLOADED, f"the server's buffered-request budget "
+                                                        f"({self.request_budget.total} bytes) cannot hold a frame of "
+                                                        f"{n} bytes now ({self.request_budget.used} in use); retry later")
+                                held, held_frame = n, before
+                        if conn.buffered_bytes >= _OFFLOAD_DECODE_BYTES:
+                            ev = await loop.run_in_executor(self._decoder, conn.next_event)
+                        else:
+                            ev = conn.next_event()
                     except RequestError as exc:
                         log("request_error", sensor, peer, {"code": exc.code, "id": exc.request_id, "message": exc.message})
                         await self._write(writer, conn.send(Connection.error_reply(exc)))
+                        ev = None
+                    if conn.frames_received != before:  # a frame was cut from the stream
+                        if held:
+                            self.request_budget.release(held)
+                            held = 0
+                        frame_started = time.monotonic() if conn.buffered_bytes else None
+                    if ev is None:
                         continue
-                    except ProtocolError as exc:
-                        log("protocol_error", sensor, peer, {"code": exc.code, "message": exc.message})
-                        reason = f"protocol error {exc.code}"
-                        try:
-                            await self._write(writer, conn.send(Connection.error_reply(exc)))
-                        except (OSError, asyncio.TimeoutError):
-                            pass
-                        return
                     if ev is NEED_DATA:
                         break
                     if isinstance(ev, ConnectionClosed):
                         return
                     if isinstance(ev, Hello):
-                        log("hello", sensor, peer, {"client": ev.client})
-                        await self._write(writer, conn.send(svc.hello_reply))
+                        state["pending"] = False
+                        self.peers.hello_done(sensor)
+                        log("hello", sensor, peer, {"client": ev.client, "run_seed": ev.run_seed})
+                        await self._write(writer, conn.send(self.hello_replies[sensor]))
+                        last_active = time.monotonic()
                         continue
+                    out = await self._answer(sensor, conn, ev, peer)
+                    served += 1
                     try:
-                        out = await loop.run_in_executor(svc.executor, svc.handle, conn, ev)
-                        served += 1
-                    except RequestError as exc:
-                        exc.request_id = ev.id if exc.request_id is None else exc.request_id
-                        log("request_error", sensor, peer, {"code": exc.code, "id": exc.request_id, "message": exc.message})
-                        out = conn.send(Connection.error_reply(exc))
-                    except Exception as exc:  # backend failure: report it, keep serving
-                        log("internal_error", sensor, peer, {"id": ev.id, "error": repr(exc),
-                                                             "traceback": traceback.format_exc(limit=6)})
-                        out = conn.send(ErrorReply(id=ev.id, code=E.INTERNAL, message=f"{type(exc).__name__}: {exc}"))
-                    await self._write(writer, out)
+                        await self._write(writer, out[0])
+                    finally:
+                        self.reply_budget.release(out[1])
+                    del out
+                    last_active = time.monotonic()
+                # -- wait for more bytes, as long as the connection's limits allow
+                now = time.monotonic()
+                if state["pending"]:
+                    deadline = opened + lim.hello_timeout_s
+                    why = f"no hello accepted within {lim.hello_timeout_s:g} s of connecting"
+                else:
+                    deadline = last_active + lim.idle_timeout_s
+                    why = f"no request for {lim.idle_timeout_s:g} s (idle timeout)"
+                if frame_started is not None and frame_started + lim.frame_timeout_s < deadline:
+                    deadline = frame_started + lim.frame_timeout_s
+                    why = f"frame not completed within {lim.frame_timeout_s:g} s of its first byte"
+                if deadline <= now:
+                    raise _Timeout(why)
+                try:
+                    data = await asyncio.wait_for(reader.read(_READ_CHUNK), deadline - now)
+                except asyncio.TimeoutError:
+                    raise _Timeout(why) from None
+                conn.receive_data(data)
+        except ProtocolError as exc:
+            log("protocol_error", sensor, peer, {"code": exc.code, "message": exc.message})
+            reason = f"protocol error {exc.code}"
+            if exc.code == E.UNAUTHORIZED:
+                self.peers.auth_failed(host)
+                await asyncio.sleep(lim.auth_fail_delay_s)  # a wrong-token loop gets a few tries a second at most
+            final = _error_bytes(Connection.error_reply(exc))
+        except _Timeout as exc:
+            partial = f" ({conn._decoder.describe_partial()})" if conn.buffered_bytes else ""
+            message = f"{exc}{partial}; closing"
+            log("timeout", sensor, peer, {"message": message})
+            reason = f"timeout: {exc}"
+            final = _error_bytes(ErrorReply(id=None, code=E.TIMEOUT, message=message))
         except asyncio.TimeoutError:
             reason = f"send timeout ({self.send_timeout_s:g} s): peer does not read"
             log("send_timeout", sensor, peer, {"timeout_s": self.send_timeout_s})
+            abort = True  # its buffer will never drain
         except (ConnectionError, OSError) as exc:
             reason = f"connection lost: {exc!r}"
+            abort = True
         except asyncio.CancelledError:
             reason = "server shutdown"
+            abort = True
             raise
         finally:
-            transport = writer.transport
-            if reason.startswith("send timeout"):
-                transport.abort()  # its buffer will never drain
-            else:
-                transport.close()
+            if held:
+                self.request_budget.release(held)
             log("disconnect", sensor, peer, {"reason": reason, "requests": served, "buffered_bytes": conn.buffered_bytes})
+            if abort:
+                writer.transport.abort()
+            elif final is not None or not writer.transport.is_closing():
+                await self._finish(reader, writer, final, linger_s=_LINGER_S if final is not None else 0.0)
+
+    async def _answer(self, sensor: str, conn: Connection, msg: Any, peer: str) -> tuple[bytes, int]:
+        """The reply bytes to one request and the reply-budget bytes they hold (the caller releases them)."""
+        log = self.log
+        est = estimate_reply_bytes(msg, self.hello_replies[sensor].model)
+        if not self.reply_budget.reserve(est):
+            message = (f"{msg.op} refused for now: replies not yet sent hold {self.reply_budget.used} of the "
+                       f"server's {self.reply_budget.total} reply bytes and this one may need {est}; retry later")
+            log("busy", sensor, peer, {"id": msg.id, "message": message})
+            return _error_bytes(ErrorReply(id=msg.id, code=E.BUSY, message=message)), 0
+        held = est
+        try:
+            key = noise_key(conn.run_seed, msg.id)
+            lane = lane_of(sensor, msg)
+            loop = asyncio.get_running_loop()
+            try:
+                if self._pool is not None:
+                    reply = await self._pool.call(lane, msg, key)
+                    if isinstance(reply, Frame):
+                        set_frame_index(reply, self._next_index(sensor))
+                    out = await loop.run_in_executor(self._encoder, conn.send, reply)
+                    del reply
+                else:
+                    out = await loop.run_in_executor(self._lanes[lane], self._compute_local, sensor, conn, msg, key)
+            except RequestError as exc:
+                exc.request_id = msg.id if exc.request_id is None else exc.request_id
+                log("request_error", sensor, peer, {"code": exc.code, "id": exc.request_id, "message": exc.message})
+                out = conn.send(Connection.error_reply(exc))
+            except (WorkerError, BackendOutputError, Exception) as exc:  # backend failure: report it, keep serving
+                trace = exc.trace if isinstance(exc, WorkerError) else traceback.format_exc(limit=6)
+                text = str(exc) if isinstance(exc, WorkerError) else f"{type(exc).__name__}: {exc}"
+                log("internal_error", sensor, peer, {"id": msg.id, "error": text, "traceback": trace})
+                out = conn.send(ErrorReply(id=msg.id, code=E.INTERNAL, message=text))
+            self.reply_budget.release(held)
+            held = 0
+            self.reply_budget.force(len(out))
+            return out, len(out)
+        finally:
+            if held:
+                self.reply_budget.release(held)
+
+    def _next_index(self, sensor: str) -> int:
+        with self._counter_lock:
+            i = self._frame_counters.get(sensor, 0)
+            self._frame_counters[sensor] = i + 1
+            return i
+
+    def _compute_local(self, sensor: str, conn: Connection, msg: Any, key: int) -> bytes:
+        """Lane thread: compute the reply to msg and return its bytes."""
+        reply = self._services[sensor].reply(msg, key, lambda: self._next_index(sensor))
+        # The connection's coroutine is suspended awaiting this job, so using it here is race-free.
+        return conn.send(reply)
+
+
+def _error_bytes(err: ErrorReply) -> bytes:
+    from protocol.framing import encode_frame
+
+    return encode_frame(err.to_pairs())
+
+
+def _replace(limits: ServerLimits, **changes: Any) -> ServerLimits:
+    import dataclasses
+
+    return dataclasses.replace(limits, **changes)
 
 
 # ---------------------------------------------------------------- running it
 class DaemonThread:
     """A Daemon on its own event-loop thread (tests, an embedded server). Use as a context manager."""
 
-    def __init__(self, backends: Mapping[str, Any], **daemon_kwargs: Any):
+    def __init__(self, backends: Mapping[str, Any] | None, **daemon_kwargs: Any):
         self.daemon = Daemon(backends, **daemon_kwargs)  # validation errors surface here, in the caller
         self.addresses: dict[str, tuple[str, int]] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -557,127 +596,21 @@ class DaemonThread:
         self.stop()
 
 
-def start_in_thread(backends: Mapping[str, Any], host: str = "127.0.0.1", base_port: int = 0,
+def start_in_thread(backends: Mapping[str, Any] | None, host: str = "127.0.0.1", base_port: int = 0,
                     token: str | None = None, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, **kw: Any) -> DaemonThread:
     """Start a daemon on a background thread (ephemeral ports by default); returns once all sockets listen."""
     return DaemonThread(backends, host=host, base_port=base_port, token=token,
                         max_frame_bytes=max_frame_bytes, **kw).start()
 
 
-def _load_backends(scene_path: str | os.PathLike, seed: int | None = None) -> dict[str, Any]:
-    path = Path(scene_path)
-    # Lazy: the terrain and the renderers are heavy, and the socket tests do not need them.
-    from scenes.schema import load_scene, replace_seed
-    from sensor_server.app import build_backends
-
-    scene = load_scene(path)
-    if seed is not None:
-        scene = replace_seed(scene, seed)
-    return build_backends(scene)
-
-
-def serve(scene_path_or_backends: str | os.PathLike | Mapping[str, Any], host: str = "127.0.0.1",
-          base_port: int = DEFAULT_BASE_PORT, token: str | None = None,
-          max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, *, ready_stream: TextIO | None = None,
-          log_stream: TextIO | None = None, send_timeout_s: float = DEFAULT_SEND_TIMEOUT_S,
-          seed: int | None = None) -> None:
-    """Run the daemon until SIGTERM/SIGINT. Prints the ready line on stdout once every socket listens.
-
-    scene_path_or_backends: a scene TOML path (scenes.schema.load_scene, then
-    sensor_server.app.build_backends(scene))
-    or a {sensor: backend} mapping. Bad arguments raise ValueError before anything is bound.
-    """
-    ready_stream = sys.stdout if ready_stream is None else ready_stream
-    log_stream = sys.stderr if log_stream is None else log_stream
-    check_listen_args(host, base_port, token, max_frame_bytes, send_timeout_s)
-    if isinstance(scene_path_or_backends, Mapping):
-        backends = dict(scene_path_or_backends)
-    else:
-        backends = _load_backends(scene_path_or_backends, seed)
-    daemon = Daemon(backends, host=host, base_port=base_port, token=token, max_frame_bytes=max_frame_bytes,
-                    log_stream=log_stream, send_timeout_s=send_timeout_s)
-
-    async def main() -> None:
-        stop = asyncio.Event()
-        loop = asyncio.get_running_loop()
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGTERM, signal.SIGINT):
-                loop.add_signal_handler(sig, stop.set)
-        await daemon.run_forever(stop, ready_stream)
-
-    asyncio.run(main())
-
-
-def add_serve_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """The `serve` options, for tigerstripe/cli.py to reuse on its subparser."""
-    parser.add_argument("scene", metavar="SCENE", help="scene TOML file")
-    parser.add_argument("--host", default="127.0.0.1",
-                        help="address to bind (default 127.0.0.1; a non-loopback address needs --token-file)")
-    parser.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
-                        help="camera port; thermal +1, lidar +2, truth +3; 0 = ephemeral ports (default 47010)")
-    parser.add_argument("--token-file", default=None,
-                        help="file holding the token every client must send in its hello")
-    parser.add_argument("--max-frame-mib", type=float, default=DEFAULT_MAX_FRAME_BYTES / 2**20,
-                        help="largest request frame accepted, MiB (default 64)")
-    parser.add_argument("--exit-with-parent", action="store_true",
-                        help="shut down cleanly when the process that started this one dies (embedded servers)")
-    parser.add_argument("--seed", type=int, default=None,
-                        help="override the scene's seed (terrain and sensor noise), e.g. per campaign run")
-    return parser
-
-
-def read_token_file(path: str | os.PathLike) -> str:
-    try:
-        token = Path(path).read_text(encoding="utf-8").strip()
-    except OSError as exc:
-        raise ValueError(f"--token-file {str(path)!r}: cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"--token-file {str(path)!r}: not UTF-8 text") from None
-    if not token or any(c.isspace() for c in token):
-        raise ValueError(f"--token-file {str(path)!r}: must hold one non-empty token without whitespace")
-    return token
-
-
-def _watch_parent(period_s: float = 1.0) -> None:
-    """SIGTERM ourselves once our parent is gone (we get re-parented), so an embedded server
-    never outlives a killed landing or campaign worker."""
-    parent = os.getppid()
-
-    def watch() -> None:
-        while True:
-            time.sleep(period_s)
-            if os.getppid() != parent:
-                os.kill(os.getpid(), signal.SIGTERM)
-                return
-
-    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
-
-
-def cmd_serve(args: argparse.Namespace) -> int:
-    """Run `serve` from parsed arguments (see add_serve_arguments). Returns the exit status."""
-    try:
-        token = None if args.token_file is None else read_token_file(args.token_file)
-        mib = args.max_frame_mib
-        if not (mib > 0 and mib * 2**20 <= MAX_FRAME_LIMIT):
-            raise ValueError(f"--max-frame-mib must be in (0, {MAX_FRAME_LIMIT / 2**20:.0f}], got {mib}")
-        if args.seed is not None and args.seed < 0:
-            raise ValueError(f"--seed must be >= 0, got {args.seed}")
-        if getattr(args, "exit_with_parent", False):
-            _watch_parent()
-        serve(args.scene, host=args.host, base_port=args.base_port, token=token,
-              max_frame_bytes=max(64, int(mib * 2**20)), seed=args.seed)
-    except ValueError as exc:
-        print(f"tigerstripe serve: error: {exc}", file=sys.stderr, flush=True)
-        return 2
-    return 0
-
-
-def main_serve(argv: list[str] | None = None) -> int:
-    """`tigerstripe serve SCENE [--host H] [--base-port P] [--token-file F] [--max-frame-mib M]`."""
-    parser = add_serve_arguments(argparse.ArgumentParser(prog="tigerstripe serve",
-                                                         description="Run the sensor daemon for a scene."))
-    return cmd_serve(parser.parse_args(argv))
-
+# The `serve` command lives in serve_cli.py; its names are the daemon's public interface too.
+from .serve_cli import (  # noqa: E402
+    add_serve_arguments,
+    cmd_serve,
+    main_serve,
+    read_token_file,
+    serve,
+)
 
 if __name__ == "__main__":
     sys.exit(main_serve())

@@ -68,6 +68,7 @@ def _netns_or_skip(tag: str) -> NetnsPair:
 def test_server_and_landing_as_separate_processes(tmp_path, network):
     token = tmp_path / "token.txt"
     token.write_text("e2e-secret-token\n")
+    token.chmod(0o600)  # the server refuses a token file others can read
     base = free_port_block()
     if network == "netns":
         pair = _netns_or_skip(str(os.getpid() % 100000))

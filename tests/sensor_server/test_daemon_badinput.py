@@ -63,9 +63,18 @@ def test_garbage_bytes_close_only_that_connection(server, healthy, data):
 
 def test_oversize_length_is_refused_without_reading_the_body(server, healthy):
     r = Raw(server.ports["lidar"])
+    r.hello()
     r.send_bytes(struct.pack(">I", 64 * 1024 * 1024 + 1))
     reply = r.read()
     assert reply["code"] == E.FRAME_TOO_LARGE and str(64 * 1024 * 1024) in reply["message"]
+    assert r.closed_by_peer()
+
+
+def test_before_hello_a_frame_over_64_kib_is_refused(server, healthy):
+    r = Raw(server.ports["lidar"])
+    r.send_bytes(struct.pack(">I", 64 * 1024 + 1))
+    reply = r.read()
+    assert reply["code"] == E.FRAME_TOO_LARGE and "65536 bytes before hello" in reply["message"]
     assert r.closed_by_peer()
 
 
@@ -194,11 +203,14 @@ def test_unknown_op_and_op_of_another_socket(server, healthy):
     t.close()
 
 
-def test_missing_hello_then_hello(server, healthy):
+def test_a_request_before_hello_closes_the_connection(server, healthy):
     r = Raw(server.ports["camera"])
     r.send_obj(Raw.capture_obj(id=1))
     reply = r.read()
     assert reply["code"] == E.HELLO_REQUIRED and reply["id"] == 1
+    assert r.closed_by_peer()
+    r.close()
+    r = Raw(server.ports["camera"])
     assert r.hello()["op"] == "hello"
     r.send_obj({"op": "hello", "protocol": 1, "client": "again"})
     assert r.read()["code"] == E.BAD_STATE

@@ -24,7 +24,7 @@ from sensor_server.daemon import start_in_thread
 from test_daemon_fakes import DOWN_WXYZ, Raw, make_backends
 
 FRAMES_PER_CONNECTION = 7
-EXAMPLES = 300  # ~ 300 x (7 + tail) answered frames; counted, must reach 2,000
+EXAMPLES = 380  # ~ 380 x (7 + tail) answered frames on greeted connections; counted, must reach 2,000
 
 scalars = st.one_of(
     st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1), st.floats(allow_nan=True, allow_infinity=True),
@@ -126,6 +126,12 @@ def test_fuzz_2000_frames_then_server_still_correct():
             replies = read_replies(r.sock)
             r.close()
             stats["connections"] += 1
+            if not greet:
+                # before a hello only a hello is read: the first frame ends the connection
+                codes = [decode_payload(p)["code"] for p in replies]
+                assert len(replies) == 1 and codes[0] in (E.HELLO_REQUIRED, E.DECODE_ERROR, E.FRAME_TOO_LARGE), codes
+                stats["fatal"] += 1
+                return
             # one reply per frame of the body, none of them fatal; then at least one for a tail
             assert len(replies) >= len(frames) + (last is not None)
             fatal_seen = False

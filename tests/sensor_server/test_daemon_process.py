@@ -78,11 +78,23 @@ def test_sigint_also_stops_cleanly():
     (["scene.toml", "--max-frame-mib", "0"], "--max-frame-mib"),
     (["scene.toml", "--token-file", "EMPTY"], "non-empty token"),
     (["scene.toml", "--token-file", "no/such/token"], "cannot read"),
+    (["scene.toml", "--token-file", "OPEN"], "mode 0644 lets group or others read"),
+    (["scene.toml", "--token-file", "GROUP"], "mode 0640 lets group or others read"),
+    (["scene.toml", "--workers", "0"], "--workers"),
+    (["scene.toml", "--hello-timeout-s", "0"], "--hello-timeout-s"),
+    (["scene.toml", "--max-connections", "0"], "--max-connections"),
+    (["scene.toml", "--reply-budget-mib", "-1"], "--reply-budget-mib"),
 ])
 def test_serve_arguments_are_checked_before_anything_starts(tmp_path, monkeypatch, capsys, argv, words):
     empty = tmp_path / "empty.token"
     empty.write_text("  \n")
-    argv = [str(empty) if a == "EMPTY" else a for a in argv]
+    empty.chmod(0o600)
+    files = {"EMPTY": empty}
+    for name, mode in (("OPEN", 0o644), ("GROUP", 0o640)):
+        files[name] = tmp_path / f"{name}.token"
+        files[name].write_text("secret-token\n")
+        files[name].chmod(mode)
+    argv = [str(files[a]) if a in files else a for a in argv]
     monkeypatch.chdir(tmp_path)
     assert main_serve(argv) == 2
     err = capsys.readouterr().err

@@ -5,7 +5,10 @@
 
 - Each run draws its own seed from the scene seed and the run index, and that
   seed disperses the initial state, the sensor noise and (with an embedded
-  server per run) the terrain.
+  server per run) the terrain. On a shared server (``--server``) the terrain is
+  the server's, and the run seed travels in every hello: the daemon keys the
+  run's sensor noise, orbital DEM error and orbital image noise by it, so each
+  run still flies its own realisation of them (protocol/SPEC.md section 9).
 - Runs execute on a Dask LocalCluster (``--workers K``, one thread per
   worker process, because each run is already CPU-bound) or on an existing
   cluster (``--scheduler``). Dask was chosen over a process pool because the

@@ -169,8 +169,13 @@ class _Client:
 
     @classmethod
     def connect(cls, host: str, port: int, client_name: str, token: str | None = None, timeout_s: float = 10.0,
-                max_frame_bytes: int = CLIENT_MAX_FRAME_BYTES):
-        """Open a TCP connection, say hello, return the client. hello result: .sensor, .model, .hello."""
+                max_frame_bytes: int = CLIENT_MAX_FRAME_BYTES, run_seed: int | None = None):
+        """Open a TCP connection, say hello, return the client. hello result: .sensor, .model, .hello.
+
+        run_seed: sent in the hello; the server then keys this connection's sensor and
+        orbital-product noise by (scene seed, run_seed, request id), so runs sharing one
+        daemon draw independent noise (SPEC.md 9). None: keyed by the request id alone.
+        """
         if not (isinstance(timeout_s, (int, float)) and timeout_s > 0):
             raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
         if isinstance(port, bool) or not isinstance(port, int) or not 1 <= port <= 65535:
@@ -181,7 +186,7 @@ class _Client:
         conn = Connection(Role.CLIENT, max_frame_bytes=max_frame_bytes)
         self = cls(sock, conn, None, float(timeout_s), where)  # type: ignore[arg-type]
         try:
-            reply = self.request(Hello(protocol=PROTOCOL_VERSION, client=client_name, token=token))
+            reply = self.request(Hello(protocol=PROTOCOL_VERSION, client=client_name, token=token, run_seed=run_seed))
             if not isinstance(reply, HelloReply):
                 raise ProtocolError(E.BAD_STATE, f"{where} answered hello with {reply.op}")
             self.hello = reply
@@ -410,11 +415,11 @@ def parse_ready_line(line: str) -> dict[str, tuple[str, int]]:
 
 
 def connect_all(host: str | None, ports: Mapping[str, int | tuple[str, int]], client_name: str = "tigerstripe-gnc",
-                token: str | None = None, timeout_s: float = 10.0) -> dict[str, _Client]:
+                token: str | None = None, timeout_s: float = 10.0, run_seed: int | None = None) -> dict[str, _Client]:
     """Connect to every sensor in ports ({sensor: port} or parse_ready_line's {sensor: (host, port)}).
 
-    Returns {sensor: SensorClient | TruthClient}. host is used for bare ports. On failure the
-    connections already open are closed again.
+    Returns {sensor: SensorClient | TruthClient}. host is used for bare ports. run_seed: sent in
+    every hello (see _Client.connect). On failure the connections already open are closed again.
     """
     clients: dict[str, _Client] = {}
     try:
@@ -423,7 +428,7 @@ def connect_all(host: str | None, ports: Mapping[str, int | tuple[str, int]], cl
             if h is None:
                 raise ValueError(f"connect_all: no host for {sensor} (give host or (host, port) pairs)")
             kind = TruthClient if sensor == "truth" else SensorClient
-            clients[sensor] = kind.connect(h, p, client_name, token=token, timeout_s=timeout_s)
+            clients[sensor] = kind.connect(h, p, client_name, token=token, timeout_s=timeout_s, run_seed=run_seed)
             if clients[sensor].sensor != sensor:
                 raise ValueError(f"connect_all: {h}:{p} serves {clients[sensor].sensor}, expected {sensor}")
     except BaseException:

@@ -110,14 +110,17 @@ class SensorLink:
     """The four socket clients of one landing."""
 
     def __init__(self, address: ServerAddress, token: str | None = None, timeout_s: float = 60.0,
-                 client_name: str = "tigerstripe-land"):
+                 client_name: str = "tigerstripe-land", run_seed: int | None = None):
+        # run_seed (in every hello): the server keys this run's sensor and prior-map noise by it.
         self.clients: dict[str, Any] = {}
         try:
             for name in CAPTURE_SENSORS:
                 host, port = address.endpoints[name]
-                self.clients[name] = SensorClient.connect(host, port, client_name, token=token, timeout_s=timeout_s)
+                self.clients[name] = SensorClient.connect(host, port, client_name, token=token, timeout_s=timeout_s,
+                                                          run_seed=run_seed)
             host, port = address.endpoints["truth"]
-            self.truth: TruthClient = TruthClient.connect(host, port, client_name, token=token, timeout_s=timeout_s)
+            self.truth: TruthClient = TruthClient.connect(host, port, client_name, token=token, timeout_s=timeout_s,
+                                                          run_seed=run_seed)
         except BaseException:
             self.close()
             raise
@@ -939,7 +942,9 @@ def run_landing(scene_path: str | Path | None = None, seed: int | None = None, o
             embedded = EmbeddedServer(scene.source_path, log_path=(out / "server.log") if out else None,
                                       seed=scene.seed)
             address = embedded.start()
-        link = SensorLink(address, token=token)
+        # A shared daemon (--server) serves many runs: the run's seed keys its noise there, so each
+        # run flies its own DEM error and sensor noise. An embedded server is started with the seed.
+        link = SensorLink(address, token=token, run_seed=scene.seed if server else None)
         try:
             sim = LandingSimulation(scene, link, target_xy_m=target_xy_m, recorder=recorder, realtime=realtime)
             sim.reset()

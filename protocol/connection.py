@@ -26,7 +26,14 @@ from typing import Union
 
 from . import errors as E
 from .errors import LocalStateError, ProtocolError, RequestError
-from .framing import DEFAULT_MAX_FRAME_BYTES, FrameDecoder, decode_payload, encode_frame, encode_frame_parts
+from .framing import (
+    DEFAULT_MAX_FRAME_BYTES,
+    MAX_REQUEST_CONTAINER_LEN,
+    FrameDecoder,
+    decode_payload,
+    encode_frame,
+    encode_frame_parts,
+)
 from .messages import (
     PROTOCOL_VERSION,
     REPLIES,
@@ -161,7 +168,8 @@ class Connection:
             self.state = State.CLOSED
             return ConnectionClosed()
         try:
-            d = decode_payload(payload)
+            # A server bounds the arrays and maps of requests; a client takes any reply.
+            d = decode_payload(payload, MAX_REQUEST_CONTAINER_LEN if self.role is Role.SERVER else None)
         except ProtocolError:
             self.state = State.BROKEN
             raise

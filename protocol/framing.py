@@ -114,8 +114,18 @@ def _pairs_hook(pairs: list[tuple[Any, Any]]) -> dict:
     return out
 
 
-def decode_payload(payload: bytes) -> dict[str, Any]:
-    """One frame's payload -> dict. Anything but exactly one string-keyed map is a ProtocolError."""
+#: Most items in one msgpack array or map of a request: requests carry bulk data as bin, so a
+#: long array can only make the decoder allocate ~8x the frame in Python objects.
+MAX_REQUEST_CONTAINER_LEN = 65536
+
+
+def decode_payload(payload: bytes, max_container_len: int | None = None) -> dict[str, Any]:
+    """One frame's payload -> dict. Anything but exactly one string-keyed map is a ProtocolError.
+
+    max_container_len: refuse (decode_error) arrays and maps with more items (None: the payload's length).
+    """
+    limits = {} if max_container_len is None else {"max_array_len": max_container_len,
+                                                    "max_map_len": max_container_len}
     try:
         obj = msgpack.unpackb(
             payload,
@@ -123,6 +133,7 @@ def decode_payload(payload: bytes) -> dict[str, Any]:
             strict_map_key=True,
             use_list=True,
             object_pairs_hook=_pairs_hook,
+            **limits,
         )
     except Exception as exc:  # msgpack raises several unrelated types (ExtraData, ValueError, ...)
         raise ProtocolError(DECODE_ERROR, f"payload of {len(payload)} bytes is not one msgpack value: {exc}") from None

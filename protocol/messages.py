@@ -44,8 +44,8 @@ PRIOR_MAP_MAX_CELLS = 4096
 HAZARD_PATCH_MAX_CELLS = 2**20
 #: Largest hazard_patch side, m: far beyond any map, small enough that no cell count overflows.
 HAZARD_PATCH_MAX_SIZE_M = 1.0e6
-#: Most points one heights request may carry (8 MiB of xy_m): a larger query is split by the client.
-HEIGHTS_MAX_POINTS = 2**20
+#: Most points one heights request may carry (2 MiB of xy_m): a larger query is split by the client.
+HEIGHTS_MAX_POINTS = 2**18
 #: run_seed range in a hello (SPEC.md 5.1, 9).
 RUN_SEED_MAX = 2**63 - 1
 #: Model keys every camera/thermal hello reply carries (OpenCV pinhole, pixels).

@@ -79,6 +79,8 @@ _OFFLOAD_DECODE_BYTES = 256 * 1024
 #: After a fatal error the server half-closes and reads what the peer still sends for this long,
 #: so that its error message is not lost to a TCP reset.
 _LINGER_S = 2.0
+#: Refused connections answered at once at most; past that a refused connection is just closed.
+_MAX_REFUSING = 64
 #: File descriptors kept for everything but client connections (logs, pipes, the scene's files).
 _FD_RESERVE = 64
 
@@ -194,6 +196,7 @@ class Daemon:
         self.reply_budget = ByteBudget("reply", limits.reply_budget_bytes)
         self._servers: list[asyncio.base_events.Server] = []
         self._tasks: set[asyncio.Task] = set()
+        self._refusing = 0  # refused connections still being answered
         self._closed = False
 
     # -- lifecycle
@@ -312,9 +315,20 @@ class Daemon:
         try:
             refusal = self.peers.admit(sensor, host)
             if refusal is not None:
-                code = E.UNAUTHORIZED if refusal.startswith("unauthorized") else E.OVERLOADED
-                self.log("refused", sensor, peer, {"code": code, "message": refusal})
-                err = ErrorReply(id=None, code=code, message=refusal)
+                code, message = refusal
+                self.log("refused", sensor, peer, {"code": code, "message": message})
+                if self._refusing >= _MAX_REFUSING:
+                    writer.transport.abort()  # a storm: no reply, no descriptor held
+                    return
+                err = ErrorReply(id=None, code=code, message=message)
+                self._refusing += 1
+                try:
+                    if code == E.UNAUTHORIZED:  # a locked-out peer waits as a failed hello does
+                        await asyncio.sleep(self.limits.auth_fail_delay_s)
+                    await self._finish(reader, writer, _error_bytes(err), linger_s=0.5)
+                finally:
+                    self._refusing -= 1
+                return
                 await self._finish(reader, writer, _error_bytes(err), linger_s=0.5)
                 return
             state = {"pending": True}

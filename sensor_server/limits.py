@@ -20,6 +20,8 @@ from collections import deque
 from dataclasses import dataclass, fields
 from typing import Any, TextIO
 
+from protocol.errors import OVERLOADED, UNAUTHORIZED
+
 __all__ = ["ServerLimits", "ByteBudget", "PeerTable", "JsonLog", "MIB"]
 
 MIB = 1024 * 1024
@@ -120,21 +122,21 @@ class PeerTable:
         self._pending: dict[str, int] = {}                 # sensor -> connections before their hello
         self._failures: dict[str, deque] = {}              # peer host -> monotonic times of failed hellos
 
-    def admit(self, sensor: str, host: str) -> str | None:
-        """Count a new connection in, or return why it is refused (then nothing is counted)."""
+    def admit(self, sensor: str, host: str) -> tuple[str, str] | None:
+        """Count a new connection in, or return (error code, why) it is refused (then nothing is counted)."""
         lim = self.limits
         locked = self.locked_out_s(host)
         if locked > 0:
-            return (f"unauthorized: {lim.auth_failures} failed hellos from {host} within {lim.auth_window_s:g} s; "
-                    f"retry in {locked:.1f} s")
+            return UNAUTHORIZED, (f"{lim.auth_failures} failed hellos from {host} within {lim.auth_window_s:g} s; "
+                                  f"retry in {locked:.1f} s")
         if self._open.get(sensor, 0) >= lim.max_connections:
-            return f"too many connections: the {sensor} socket holds its limit of {lim.max_connections}"
+            return OVERLOADED, f"too many connections: the {sensor} socket holds its limit of {lim.max_connections}"
         if self._per_peer.get((sensor, host), 0) >= lim.max_connections_per_peer:
-            return (f"too many connections from {host}: the {sensor} socket holds its limit of "
-                    f"{lim.max_connections_per_peer} per peer")
+            return OVERLOADED, (f"too many connections from {host}: the {sensor} socket holds its limit of "
+                                f"{lim.max_connections_per_peer} per peer")
         if self._pending.get(sensor, 0) >= lim.max_pending_hello:
-            return (f"too many connections waiting for their hello on the {sensor} socket "
-                    f"(limit {lim.max_pending_hello}; each has {lim.hello_timeout_s:g} s)")
+            return OVERLOADED, (f"too many connections waiting for their hello on the {sensor} socket "
+                                f"(limit {lim.max_pending_hello}; each has {lim.hello_timeout_s:g} s)")
         self._open[sensor] = self._open.get(sensor, 0) + 1
         self._per_peer[(sensor, host)] = self._per_peer.get((sensor, host), 0) + 1
         self._pending[sensor] = self._pending.get(sensor, 0) + 1

@@ -73,7 +73,8 @@ def lane_of(sensor: str, msg: Message) -> str:
 def estimate_reply_bytes(msg: Message, model: Mapping[str, Any]) -> int:
     """An upper estimate of the encoded reply (for the pending-reply budget), from the request and the model."""
     if isinstance(msg, HeightsRequest):
-        return len(msg.xy_m) // 2 + 256
+        # the reply is 4 bytes a point; interpolating takes float64 copies and masks, ~64 bytes a point
+        return 8 * len(msg.xy_m) + 256
     if isinstance(msg, PriorMapRequest):
         return 8 * msg.cells**2 + 4096
     if isinstance(msg, HazardPatchRequest):

@@ -93,3 +93,15 @@ def test_encoder_refuses_frames_over_its_limit():
 def test_decoder_limit_is_validated(bad):
     with pytest.raises(ValueError):
         FrameDecoder(bad)
+
+
+def test_request_arrays_and_maps_are_bounded_when_asked():
+    import msgpack
+    from protocol.framing import MAX_REQUEST_CONTAINER_LEN, decode_payload
+
+    long = msgpack.packb({"op": "capture", "junk": [0] * (MAX_REQUEST_CONTAINER_LEN + 1)})
+    assert len(decode_payload(long)["junk"]) == MAX_REQUEST_CONTAINER_LEN + 1  # replies: no bound
+    with pytest.raises(ProtocolError) as e:
+        decode_payload(long, MAX_REQUEST_CONTAINER_LEN)
+    assert e.value.code == "decode_error"
+    assert decode_payload(msgpack.packb({"a": [0] * 10}), MAX_REQUEST_CONTAINER_LEN) == {"a": [0] * 10}

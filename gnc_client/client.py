@@ -159,6 +159,9 @@ class PriorMap:
 class _Client:
     """One blocking connection to one sensor socket, hello done."""
 
+    #: which op tables the connection reads (None: the sensor sockets'; "vehicle": SPEC.md 10)
+    _socket_kind: str | None = None
+
     def __init__(self, sock: socket.socket, conn: Connection, hello: HelloReply, timeout_s: float, where: str):
         self._sock = sock
         self._conn = conn
@@ -183,7 +186,7 @@ class _Client:
         where = f"{host}:{port}"
         sock = socket.create_connection((host, port), timeout=timeout_s)
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        conn = Connection(Role.CLIENT, max_frame_bytes=max_frame_bytes)
+        conn = Connection(Role.CLIENT, sensor=cls._socket_kind, max_frame_bytes=max_frame_bytes)
         self = cls(sock, conn, None, float(timeout_s), where)  # type: ignore[arg-type]
         try:
             reply = self.request(Hello(protocol=PROTOCOL_VERSION, client=client_name, token=token, run_seed=run_seed))

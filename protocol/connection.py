@@ -45,6 +45,7 @@ from .messages import (
     Message,
     peek_id,
 )
+from .vehicle import VEHICLE_REPLIES, VEHICLE_REQUESTS, VEHICLE_SOCKET
 
 #: Largest frame a server accepts before the hello (a hello is a few hundred bytes).
 HELLO_MAX_FRAME_BYTES = 64 * 1024
@@ -99,8 +100,16 @@ class Connection:
     def __init__(self, role: Role, *, sensor: str | None = None, token: str | None = None,
                  max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, hello_max_frame_bytes: int = HELLO_MAX_FRAME_BYTES):
         self.role = Role(role)
-        if sensor is not None and sensor not in SENSOR_OPS:
-            raise ValueError(f"sensor must be one of {', '.join(SENSOR_OPS)} or None, got {sensor!r}")
+        if sensor is not None and sensor not in SENSOR_OPS and sensor != VEHICLE_SOCKET:
+            raise ValueError(f"sensor must be one of {', '.join(SENSOR_OPS)}, {VEHICLE_SOCKET} or None, got {sensor!r}")
+        # The vehicle socket speaks its own ops (SPEC.md 10) over the same hello and errors.
+        if sensor == VEHICLE_SOCKET:
+            self._requests = {"hello": Hello, **VEHICLE_REQUESTS}
+            self._replies = {"hello": HelloReply, "error": ErrorReply, **VEHICLE_REPLIES}
+            self._served = frozenset(self._requests)
+        else:
+            self._requests, self._replies = REQUESTS, REPLIES
+            self._served = SENSOR_OPS[sensor] if sensor else frozenset(REQUESTS)
         if token is not None and (not isinstance(token, str) or not token):
             raise ValueError("token must be a non-empty string or None")
         self.sensor = sensor
@@ -187,8 +196,8 @@ class Connection:
             raise ProtocolError(E.HELLO_REQUIRED, f"op {shown!r} before hello: the first request must be hello", rid)
         if not isinstance(op, str):
             raise RequestError(E.BAD_FIELD, f"op: required string field, got {op!r}", rid)
-        served = SENSOR_OPS[self.sensor] if self.sensor else frozenset(REQUESTS)
-        if op not in REQUESTS or op not in served:
+        served = self._served
+        if op not in self._requests or op not in served:
             where = f"the {self.sensor} socket" if self.sensor else "this server"
             raise RequestError(E.UNKNOWN_OP, f"op {op[:64]!r} is not served by {where} (serves: {', '.join(sorted(served))})", rid)
         if self.state is State.READY and op == "hello":
@@ -198,7 +207,7 @@ class Connection:
             if isinstance(version, int) and not isinstance(version, bool) and version != PROTOCOL_VERSION:
                 raise RequestError(E.UNSUPPORTED_VERSION,
                                    f"protocol {version} is not supported; this server speaks protocol {PROTOCOL_VERSION}")
-        msg = REQUESTS[op].from_wire(d)
+        msg = self._requests[op].from_wire(d)
         if isinstance(msg, Hello):
             if msg.protocol != PROTOCOL_VERSION:
                 raise RequestError(E.UNSUPPORTED_VERSION,
@@ -219,10 +228,10 @@ class Connection:
         rid = peek_id(d)
         op = d.get("op")
         try:
-            if not isinstance(op, str) or op not in REPLIES:
+            if not isinstance(op, str) or op not in self._replies:
                 raise ProtocolError(E.UNKNOWN_OP, f"server sent unknown op {op!r}", rid)
             try:
-                msg = REPLIES[op].from_wire(d)
+                msg = self._replies[op].from_wire(d)
             except RequestError as exc:
                 raise ProtocolError(exc.code, f"server sent an invalid {op}: {exc.message}", rid) from None
             if isinstance(msg, ErrorReply):
@@ -248,7 +257,7 @@ class Connection:
         if not isinstance(msg, Message):
             raise TypeError(f"send() takes a protocol message, got {type(msg).__name__}")
         if self.role is Role.CLIENT:
-            if type(msg) not in REQUESTS.values():
+            if type(msg) not in self._requests.values():
                 raise LocalStateError(f"a client cannot send {type(msg).__name__}")
             if self.state is State.IDLE:
                 if not isinstance(msg, Hello):
@@ -260,7 +269,7 @@ class Connection:
             else:
                 raise LocalStateError(f"cannot send {msg.op} in state {self.state.value}")
             return
-        if type(msg) not in REPLIES.values():
+        if type(msg) not in self._replies.values():
             raise LocalStateError(f"a server cannot send {type(msg).__name__}")
         if isinstance(msg, ErrorReply):
             return  # allowed in any state, also to report the error that broke the stream

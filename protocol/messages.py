@@ -28,6 +28,8 @@ from .framing import U64
 
 PROTOCOL_VERSION = 1
 SENSORS = ("camera", "thermal", "lidar", "truth")
+#: What a hello reply may say the socket is: a sensor, or the plant's vehicle socket (SPEC.md 10).
+SOCKET_KINDS = SENSORS + ("vehicle",)
 IMAGE_SENSORS = ("camera", "thermal")
 #: Wire dtype name -> numpy little-endian dtype of image data.
 FRAME_DTYPES = {"uint8": np.dtype("<u1"), "uint16": np.dtype("<u2"), "float32": np.dtype("<f4")}
@@ -389,8 +391,8 @@ class HelloReply(Message):
 
     def __post_init__(self):
         _set(self, "protocol", check_int(self.op, "protocol", self.protocol, 0, 2**32 - 1))
-        if self.sensor not in SENSORS:
-            raise _bad(self.op, "sensor", f"must be one of {', '.join(SENSORS)}", self.sensor)
+        if self.sensor not in SOCKET_KINDS:
+            raise _bad(self.op, "sensor", f"must be one of {', '.join(SOCKET_KINDS)}", self.sensor)
         _set(self, "server", check_str(self.op, "server", self.server))
         if not isinstance(self.model, dict):
             raise _bad(self.op, "model", "must be a map", type(self.model).__name__)

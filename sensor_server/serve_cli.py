@@ -11,7 +11,6 @@ import asyncio
 import functools
 import os
 import signal
-import stat
 import sys
 import threading
 import time
@@ -20,6 +19,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from protocol.framing import DEFAULT_MAX_FRAME_BYTES, MAX_FRAME_LIMIT
+from protocol.tokens import read_token_file
 
 from .daemon import DEFAULT_BASE_PORT, Daemon, check_listen_args
 from .limits import MIB, ServerLimits
@@ -155,29 +155,6 @@ def limits_from_args(args: argparse.Namespace) -> ServerLimits:
     except ValueError as exc:
         name = str(exc).split(" ", 1)[0]
         raise ValueError(f"--{name.replace('_', '-')}: {exc}") from None
-
-
-def read_token_file(path: str | os.PathLike) -> str:
-    """The one token in path. Refused when the file is not a regular file or group or others may read it."""
-    where = f"--token-file {str(path)!r}"
-    try:
-        st = os.stat(path)
-    except OSError as exc:
-        raise ValueError(f"{where}: cannot read: {exc.strerror or exc}") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise ValueError(f"{where}: not a regular file")
-    if st.st_mode & 0o077:
-        raise ValueError(f"{where}: mode {stat.S_IMODE(st.st_mode):04o} lets group or others read or change the "
-                         f"token; make it private first (chmod 600 {str(path)!r})")
-    try:
-        token = Path(path).read_text(encoding="utf-8").strip()
-    except OSError as exc:
-        raise ValueError(f"{where}: cannot read: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise ValueError(f"{where}: not UTF-8 text") from None
-    if not token or any(c.isspace() for c in token):
-        raise ValueError(f"{where}: must hold one non-empty token without whitespace")
-    return token
 
 
 def _watch_parent(period_s: float = 1.0) -> None:

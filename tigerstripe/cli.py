@@ -21,6 +21,8 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "gfold": ("gnc_client.gfold_cli", "main_gfold", "solve one G-FOLD powered-descent problem file"),
     "land": ("gnc_client.land_cli", "main_land", "fly one closed-loop landing and write a run report"),
     "campaign": ("gnc_client.campaign", "main_campaign", "run a Monte-Carlo campaign of landings on Dask"),
+    "plant": ("gnc_client.truth.plant_server", "main_plant",
+              "serve the vehicle socket: the truth side of a landing, for any flight software"),
 }
 
 

@@ -109,8 +109,8 @@ class StepResult:
     ``imu_t_s`` (N), ``imu_delta_v_body_m_per_s`` (N, 3) and ``imu_delta_angle_body_rad`` (N, 3):
     the IMU's increments over each sample period ending at ``imu_t_s`` (specific force and inertial
     rate times the period). ``star_tracker``: ``(t_s, attitude_wxyz or None, reason)``. ``frames``:
-    ``(sensor, frame, None)`` with the sensor server's frame (:class:`gnc_client.client.Frame`), or
-    ``(sensor, None, reason)`` for a dropout.
+    ``(sensor, frame, None, t_s)`` with the sensor server's frame (:class:`gnc_client.client.Frame`),
+    or ``(sensor, None, reason, t_s)`` for a dropout.
     """
 
     t_s: float
@@ -330,9 +330,9 @@ class Plant:
             self.next_capture_t_s[name] = t + 1.0 / sensor.rate_hz
             scanning = name == "lidar" and sensor.mode == "scan"
             try:
-                out.append((name, self._take(name, self.T_body_sensor[name], scanning), None))
+                out.append((name, self._take(name, self.T_body_sensor[name], scanning), None, t))
             except RemoteError as exc:
-                out.append((name, None, f"server error {exc.code}: {exc.message}"))
+                out.append((name, None, f"server error {exc.code}: {exc.message}", t))
         return out
 
     def capture(self, sensor: str, gimbal_wxyz=None):

@@ -1,0 +1,379 @@
+"""The vehicle socket: the plant served over TCP (SPEC.md section 10), and ``tigerstripe plant``.
+
+    tigerstripe plant SCENE [--server HOST:BASEPORT] [--host 127.0.0.1] [--port P] [--seed N]
+                            [--token-file F] [--max-sessions 4] [--idle-timeout-s 300]
+
+Each connection is one session with its own plant (so several flight-software instances can fly
+on one plant daemon); ``reset`` starts a run with a seed, which also keys the sensor noise the
+sensor server gives that run. :class:`PlantSession` turns request messages into reply messages
+and is the same code the in-process twin (:class:`gnc_client.vehicle_client.InProcessVehicle`)
+calls, so the two give identical measurements. The socket adapter is a thread per connection
+with bounded sessions, a hello deadline, an idle deadline, a frame deadline once a frame has
+started, and a small request size limit (requests are a few hundred bytes).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import socket
+import sys
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from protocol import errors as E
+from protocol.connection import NEED_DATA, Connection, ConnectionClosed, Role
+from protocol.errors import LocalStateError, ProtocolError, RequestError
+from protocol.messages import PROTOCOL_VERSION, ErrorReply, Hello, HelloReply, PriorMapReply, PriorMapRequest
+from protocol.vehicle import (VEHICLE_SOCKET, ResetReply, ResetRequest, ScoreReply, ScoreRequest, StepReply,
+                              StepRequest, VehicleCaptureRequest, frame_entry)
+from scenes.schema import Scene
+
+from .plant import CAPTURE_SENSORS, MAX_STEP_S, ActuatorCommand, Plant, PlantError
+
+#: Largest request frame the vehicle socket reads (its requests are a few hundred bytes).
+MAX_REQUEST_BYTES = 64 * 1024
+HELLO_TIMEOUT_S = 5.0
+FRAME_TIMEOUT_S = 10.0
+DEFAULT_IDLE_TIMEOUT_S = 300.0
+DEFAULT_MAX_SESSIONS = 4
+SEND_TIMEOUT_S = 30.0
+
+
+def _frame_message(frame):
+    """A :class:`gnc_client.client.Frame` back into the wire frame message it came from."""
+    from protocol.messages import Frame
+
+    return Frame(id=frame.id, t_s=frame.t_s, frame_index=frame.frame_index, sensor=frame.sensor,
+                 fields=dict(frame.fields))
+
+
+def _frames_field(frames) -> list:
+    out = []
+    for name, frame, dropout, t_s in frames:
+        if frame is None:
+            out.append({"sensor": name, "t_s": float(t_s), "dropout": dropout})
+        else:
+            out.append(frame_entry(_frame_message(frame)))
+    return out
+
+
+class PlantSession:
+    """One flight-software session on one plant: request message in, reply message out.
+
+    ``link_factory(run_seed)`` opens a :class:`gnc_client.loop.SensorLink` to the sensor server
+    whose hellos carry ``run_seed`` (None: the session's first link, for the models and the scene).
+    """
+
+    def __init__(self, scene: Scene, link_factory, target_xy_m=None):
+        self.scene = scene
+        self._link_factory = link_factory
+        self._link = link_factory(None)
+        self._target_xy_m = target_xy_m
+        self.plant = Plant(scene, self._link, target_xy_m=target_xy_m)
+        self._model = self._static_model()
+
+    def close(self) -> None:
+        self._link.close()
+
+    @property
+    def model(self) -> dict:
+        return self._model
+
+    def _static_model(self) -> dict:
+        """What the flight software may know before a run: its nominal models (hello's ``model``)."""
+        s, p = self.scene, self.plant
+        v = p.nominal_vehicle
+        from ..dynamics import gravitational_acceleration_m_per_s2
+
+        g = gravitational_acceleration_m_per_s2(p.nominal_target_m, p.gravity)
+        sensors = {}
+        for name in CAPTURE_SENSORS:
+            sec = getattr(s.sensors, name)
+            entry = {"enabled": bool(sec.enabled), "rate_hz": float(sec.rate_hz),
+                     "T_body_sensor": [float(x) for x in np.asarray(p.T_body_sensor[name]).reshape(-1)]}
+            if name in self._link.models:
+                entry["model"] = dict(self._link.models[name])
+            sensors[name] = entry
+        st = s.sensors.star_tracker
+        R = s.requirements
+        return {
+            "scene": s.scene.name, "scene_sha256": s.source_sha256, "dt_s": p.dt_s, "max_step_s": MAX_STEP_S,
+            "vehicle": {"dry_mass_kg": v.dry_mass_kg, "wet_mass_kg": v.wet_mass_kg, "isp_s": v.isp_s,
+                        "thrust_min_N": v.thrust_min_N, "thrust_max_N": v.thrust_max_N, "cant_deg": v.cant_deg,
+                        "throttle_time_constant_s": v.throttle_time_constant_s,
+                        "attitude_rate_max_rad_per_s": v.attitude_rate_max_rad_per_s,
+                        "heading_scene": list(v.heading_scene)},
+            "gravity_at_target_m_per_s2": [float(x) for x in np.asarray(g).reshape(3)],
+            "rotation_rate_scene_rad_per_s": [float(x) for x in p.gravity.rotation_rate_scene_rad_per_s],
+            "nominal_target_m": [float(x) for x in p.nominal_target_m],
+            "requirements": {"landing_radius_m": R.landing_radius_m,
+                             "touchdown_vertical_speed_max_m_per_s": R.touchdown_vertical_speed_max_m_per_s,
+                             "touchdown_horizontal_speed_max_m_per_s": R.touchdown_horizontal_speed_max_m_per_s},
+            "imu": {"rate_hz": float(s.sensors.imu.rate_hz)},
+            "star_tracker": {"enabled": bool(st.enabled), "rate_hz": float(st.rate_hz),
+                             "sigma_cross_boresight_rad": math.radians(st.sigma_cross_boresight_arcsec / 3600.0),
+                             "sigma_roll_rad": math.radians(st.sigma_roll_arcsec / 3600.0)},
+            "sensors": sensors,
+        }
+
+    # ------------------------------------------------------------------ requests
+    def handle(self, msg):
+        """The reply to one request (RequestError for one the plant refuses)."""
+        try:
+            if isinstance(msg, ResetRequest):
+                return self._reset(msg)
+            if isinstance(msg, StepRequest):
+                return self._step(msg)
+            if isinstance(msg, VehicleCaptureRequest):
+                frame = self.plant.capture(msg.sensor, msg.gimbal_wxyz)
+                m = _frame_message(frame)
+                return type(m)(id=msg.id, t_s=m.t_s, frame_index=m.frame_index, sensor=m.sensor, fields=m.fields)
+            if isinstance(msg, PriorMapRequest):
+                return self._prior_map(msg)
+            if isinstance(msg, ScoreRequest):
+                out = self.plant.score(msg.estimate_position_m, msg.estimate_velocity_m_per_s)
+                fields = {k: v for k, v in out.items() if k not in ("success", "landed") and v is not None}
+                return ScoreReply(id=msg.id, success=bool(out["success"]), landed=bool(out["landed"]), fields=fields)
+        except PlantError as exc:
+            raise RequestError(exc.code if exc.code in E.ALL_CODES else E.BAD_FIELD, exc.message, msg.id) from None
+        raise RequestError(E.UNKNOWN_OP, f"op {msg.op!r} is not served by the vehicle socket", getattr(msg, "id", None))
+
+    def _reset(self, msg: ResetRequest) -> ResetReply:
+        seed = self.scene.seed if msg.seed is None else msg.seed
+        # a new run: the sensor server keys this run's noise by its seed
+        self._link.close()
+        self._link = self._link_factory(seed)
+        self.plant = Plant(self.scene, self._link, target_xy_m=self._target_xy_m)
+        out = self.plant.reset(seed)
+        h = out["handover"]
+        handover = {"position_m": [float(x) for x in h["position_m"]],
+                    "velocity_m_per_s": [float(x) for x in h["velocity_m_per_s"]],
+                    "attitude_wxyz": [float(x) for x in h["attitude_wxyz"]],
+                    "position_sigma_m": h["position_sigma_m"], "velocity_sigma_m_per_s": h["velocity_sigma_m_per_s"],
+                    "attitude_sigma_rad": h["attitude_sigma_rad"]}
+        return ResetReply(id=msg.id, t_s=out["t_s"], seed=out["seed"],
+                          fields={"handover": handover, "frames": _frames_field(out["frames"]),
+                                  "nominal_target_m": [float(x) for x in out["nominal_target_m"]]})
+
+    def _step(self, msg: StepRequest) -> StepReply:
+        r = self.plant.step(ActuatorCommand(msg.thrust_N, msg.attitude_wxyz, msg.body_rate_rad_per_s), msg.duration_s)
+        stars = [{"t_s": float(t), "attitude_wxyz": None if q is None else [float(x) for x in q], "reason": reason}
+                 for t, q, reason in r.star_tracker]
+        fields: dict[str, Any] = {"landed": bool(r.landed), "events": r.events}
+        if self.plant.failure_reason:
+            fields["failure_reason"] = self.plant.failure_reason
+        return StepReply(id=msg.id, t_s=r.t_s, imu_count=int(len(r.imu_t_s)),
+                         imu_t_s=np.ascontiguousarray(r.imu_t_s, "<f8").tobytes(),
+                         imu_delta_v_body_m_per_s=np.ascontiguousarray(r.imu_delta_v_body_m_per_s, "<f8").tobytes(),
+                         imu_delta_angle_body_rad=np.ascontiguousarray(r.imu_delta_angle_body_rad, "<f8").tobytes(),
+                         star_tracker=stars, frames=_frames_field(r.frames), contact=bool(r.contact),
+                         done=bool(self.plant.done), fields=fields)
+
+    def _prior_map(self, msg: PriorMapRequest) -> PriorMapReply:
+        pm = self.plant.prior_map(msg.centre_m, msg.extent_m, msg.spacing_m, msg.sun_azimuth_deg,
+                                  msg.sun_elevation_deg)
+        ny, nx = np.shape(pm.image)
+        return PriorMapReply(id=msg.id, origin_m=pm.origin_m, spacing_m=pm.spacing_m, width=nx, height=ny,
+                             image=np.ascontiguousarray(pm.image, "<f4").tobytes(),
+                             dem_m=np.ascontiguousarray(pm.dem_m, "<f4").tobytes(), dem_sigma_m=pm.dem_sigma_m,
+                             sun_direction_scene=pm.sun_direction_scene, extras=dict(pm.extras))
+
+
+# ---------------------------------------------------------------------- the socket adapter
+class PlantServer:
+    """Listens on one TCP port; one thread and one :class:`PlantSession` per connection."""
+
+    def __init__(self, session_factory, host: str = "127.0.0.1", port: int = 0, token: str | None = None,
+                 max_sessions: int = DEFAULT_MAX_SESSIONS, idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S,
+                 log=sys.stderr):
+        if max_sessions < 1:
+            raise ValueError(f"--max-sessions must be >= 1, got {max_sessions}")
+        if not idle_timeout_s > 0:
+            raise ValueError(f"--idle-timeout-s must be > 0, got {idle_timeout_s}")
+        self._factory = session_factory
+        self._token = token
+        self.max_sessions = max_sessions
+        self.idle_timeout_s = idle_timeout_s
+        self._log = log
+        self._sessions = threading.BoundedSemaphore(max_sessions)
+        self._sock = socket.create_server((host, port), reuse_port=False)
+        self._sock.settimeout(0.5)
+        self.address = self._sock.getsockname()[:2]
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._last_log: dict[str, float] = {}
+
+    def log(self, event: str, **fields) -> None:
+        """One JSON line; the same event at most once a second (a flood of refusals stays small)."""
+        now = time.monotonic()
+        if now - self._last_log.get(event, -math.inf) < 1.0:
+            return
+        self._last_log[event] = now
+        print(json.dumps({"t": round(time.time(), 3), "event": event, **fields}, default=str), file=self._log,
+              flush=True)
+
+    def serve_forever(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, peer = self._sock.accept()
+            except (socket.timeout, TimeoutError):
+                continue
+            except OSError as exc:      # e.g. out of file descriptors: back off, never spin
+                self.log("accept_failed", error=str(exc))
+                time.sleep(0.1)
+                continue
+            if not self._sessions.acquire(blocking=False):
+                self._refuse(conn, f"the plant serves at most {self.max_sessions} sessions")
+                continue
+            t = threading.Thread(target=self._serve_connection, args=(conn, peer), daemon=True)
+            self._threads = [x for x in self._threads if x.is_alive()] + [t]
+            t.start()
+
+    def start(self) -> "PlantServer":
+        threading.Thread(target=self.serve_forever, daemon=True).start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._sock.close()
+        for t in self._threads:
+            t.join(timeout=5.0)
+
+    def _refuse(self, conn: socket.socket, why: str) -> None:
+        self.log("refused", reason=why)
+        try:
+            conn.settimeout(1.0)
+            conn.sendall(_encode(ErrorReply(id=None, code=E.OVERLOADED, message=why)))
+        except OSError:
+            pass
+        finally:
+            conn.close()
+
+    def _serve_connection(self, conn: socket.socket, peer) -> None:
+        session = None
+        c = Connection(Role.SERVER, sensor=VEHICLE_SOCKET, token=self._token, max_frame_bytes=MAX_REQUEST_BYTES)
+        try:
+            deadline = time.monotonic() + HELLO_TIMEOUT_S
+            while True:
+                try:
+                    ev = c.next_event()
+                except RequestError as exc:
+                    _send(conn, c, Connection.error_reply(exc))
+                    continue
+                except ProtocolError as exc:
+                    self.log("protocol_error", peer=peer[0], code=exc.code)
+                    _send(conn, c, Connection.error_reply(exc))
+                    return
+                if ev is NEED_DATA:
+                    wait = deadline - time.monotonic()
+                    if wait <= 0:
+                        what = ("no hello" if session is None else
+                                "an unfinished frame" if c.buffered_bytes else "an idle connection")
+                        _send(conn, c, ErrorReply(id=None, code=E.TIMEOUT, message=f"closed: {what} past its time limit"))
+                        return
+                    conn.settimeout(wait)
+                    try:
+                        data = conn.recv(65536)
+                    except (socket.timeout, TimeoutError):
+                        continue
+                    c.receive_data(data)
+                    if c.buffered_bytes:      # a frame has started: it must end within its deadline
+                        deadline = min(deadline, time.monotonic() + FRAME_TIMEOUT_S)
+                    continue
+                if isinstance(ev, ConnectionClosed):
+                    return
+                if isinstance(ev, Hello):
+                    session = self._factory()
+                    _send(conn, c, HelloReply(protocol=PROTOCOL_VERSION, sensor=VEHICLE_SOCKET,
+                                              server="tigerstripe-plant", model=session.model))
+                else:
+                    try:
+                        reply = session.handle(ev)
+                    except RequestError as exc:
+                        reply = Connection.error_reply(exc)
+                    except Exception as exc:   # a bug must not take the daemon down: report it, keep serving
+                        self.log("internal_error", op=ev.op, error=f"{type(exc).__name__}: {exc}")
+                        reply = ErrorReply(id=getattr(ev, "id", None), code=E.INTERNAL,
+                                           message=f"{type(exc).__name__}: {exc}")
+                    _send(conn, c, reply)
+                deadline = time.monotonic() + self.idle_timeout_s
+        except (OSError, LocalStateError) as exc:
+            self.log("connection_error", peer=peer[0], error=str(exc))
+        finally:
+            if session is not None:
+                session.close()
+            conn.close()
+            self._sessions.release()
+
+
+def _encode(msg) -> bytes:
+    from protocol.framing import encode_frame
+
+    return encode_frame(msg.to_pairs())
+
+
+def _send(conn: socket.socket, c: Connection, msg) -> None:
+    conn.settimeout(SEND_TIMEOUT_S)
+    for part in c.send_parts(msg):
+        conn.sendall(part)
+
+
+# ---------------------------------------------------------------------- the command
+def main_plant(argv: list[str]) -> int:
+    from ..embedded_server import EmbeddedServer, ServerAddress
+    from ..land_cli import _seed, _terminate_cleanly
+    from ..loop import SensorLink
+
+    p = argparse.ArgumentParser(prog="tigerstripe plant", description="Serve the vehicle socket: the truth side "
+                                "of a landing, for any flight software (protocol/SPEC.md section 10).")
+    p.add_argument("scene", help="scene TOML file")
+    p.add_argument("--server", help="a running sensor server HOST:BASEPORT (default: start one for the scene)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (a non-loopback one needs --token-file)")
+    p.add_argument("--port", type=int, default=0, help="port (default: a free one, printed on the ready line)")
+    p.add_argument("--seed", type=_seed, help="the embedded sensor server's terrain seed (default: the scene's)")
+    p.add_argument("--token-file", help="file holding the token every hello must carry (mode 0600)")
+    p.add_argument("--max-sessions", type=int, default=DEFAULT_MAX_SESSIONS, help="concurrent sessions (default 4)")
+    p.add_argument("--idle-timeout-s", type=float, default=DEFAULT_IDLE_TIMEOUT_S,
+                   help="close a session idle this long (default 300)")
+    a = p.parse_args(argv)
+    from protocol.tokens import read_token_file
+    from scenes.schema import load_scene, replace_seed
+
+    if not 0 <= a.port <= 65535:
+        raise ValueError(f"--port must be in [0, 65535], got {a.port}")
+    token = read_token_file(a.token_file) if a.token_file else None
+    if a.host not in ("127.0.0.1", "localhost", "::1") and token is None:
+        raise ValueError(f"--host {a.host}: a non-loopback address needs --token-file")
+    scene = load_scene(a.scene)
+    if a.seed is not None:
+        scene = replace_seed(scene, a.seed)
+    _terminate_cleanly()
+    embedded = None
+    if a.server:
+        address = ServerAddress.from_base(a.server)
+    else:
+        embedded = EmbeddedServer(scene.source_path, seed=scene.seed)
+        address = embedded.start()
+    server = None
+    try:
+        def session():
+            return PlantSession(scene, lambda run_seed: SensorLink(address, client_name="tigerstripe-plant",
+                                                                   run_seed=run_seed))
+
+        server = PlantServer(session, host=a.host, port=a.port, token=token, max_sessions=a.max_sessions,
+                             idle_timeout_s=a.idle_timeout_s)
+        host, port = server.address
+        print(f"ready vehicle={host}:{port}", flush=True)
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if server is not None:
+            server.stop()
+        if embedded is not None:
+            embedded.stop()
+    return 0

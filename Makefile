@@ -10,9 +10,9 @@ OUT ?= runs/demo
 # chromium for the report screenshot test, iproute2 for the end-to-end test in two network namespaces.
 APT_PACKAGES := libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri libgles2 libusb-1.0-0 chromium iproute2
 
-.PHONY: demo test setup apt venv bench clean
+.PHONY: demo test setup apt venv js bench clean
 
-setup: apt venv
+setup: apt venv js
 
 apt:
 	@missing=""; for p in $(APT_PACKAGES); do \
@@ -23,6 +23,19 @@ apt:
 	  if [ "$$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi; \
 	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends $$missing; \
 	fi
+
+# Node.js for the JavaScript flight software in examples/js_lander (its CI test flies a landing).
+JS_EXAMPLE := examples/js_lander
+js: $(JS_EXAMPLE)/node_modules/.stamp-installed
+
+$(JS_EXAMPLE)/node_modules/.stamp-installed: $(JS_EXAMPLE)/package-lock.json
+	@if ! command -v node >/dev/null || ! command -v npm >/dev/null; then \
+	  echo "installing Debian packages: nodejs npm"; \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=""; else SUDO="sudo"; fi; \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq --no-install-recommends nodejs npm; \
+	fi
+	npm ci --prefix $(JS_EXAMPLE) --no-audit --no-fund --silent
+	touch $@
 
 venv: $(VENV)/.stamp-installed
 
@@ -42,4 +55,4 @@ bench: setup
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs .pytest_cache $(JS_EXAMPLE)/node_modules

@@ -39,12 +39,12 @@ from typing import Any
 
 import numpy as np
 
-from scenes.frames import T_body_sensor, invert_transform, quat_to_matrix, transform_points, transform_to_pose
+from scenes.frames import T_body_sensor, invert_transform, quat_to_matrix, transform_points
 from scenes.schema import Scene, load_scene, replace_seed
 from scenes.seeding import subsystem_rng
 
 from . import hazard as hda
-from .client import RemoteError, SensorClient, TruthClient
+from .client import RemoteError
 from .control import Controller, ControllerParams, ReferenceTrajectory, terminal_gate_point_m
 from .dynamics import DynamicsParams, GravityModel, ThrustCommand, TruthDynamics, TruthState
 from .dynamics import mean_thrust_over_step_N
@@ -56,11 +56,11 @@ from .imu import Imu, ImuParams
 from .nav_block import NavigationBlock
 from .navigation.geometry import so3_log
 from .truth.score import touchdown_truth, verdict
+from .truth.sensor_link import CAPTURE_SENSORS, SensorLink
 from .truth.vehicle import draw_vehicle, nominal_vehicle
 from .star_tracker import StarTracker, StarTrackerParams
 from .recorder import RunRecorder
 
-CAPTURE_SENSORS = ("camera", "thermal", "lidar")
 # Imagers whose HDA frame is gimballed onto the target (the Lidar always is, _hda_scan).
 HDA_GIMBALLED_IMAGERS = ("camera",)
 
@@ -106,42 +106,6 @@ class Mounts:
             m = getattr(scene.sensors, name).mount
             out[name] = T_body_sensor(m.position_m, m.boresight_tilt_deg, m.roll_deg)
         return cls(out)
-
-
-class SensorLink:
-    """The four socket clients of one landing."""
-
-    def __init__(self, address: ServerAddress, token: str | None = None, timeout_s: float = 60.0,
-                 client_name: str = "tigerstripe-land", run_seed: int | None = None):
-        # run_seed (in every hello): the server keys this run's sensor and prior-map noise by it.
-        self.clients: dict[str, Any] = {}
-        try:
-            for name in CAPTURE_SENSORS:
-                host, port = address.endpoints[name]
-                self.clients[name] = SensorClient.connect(host, port, client_name, token=token, timeout_s=timeout_s,
-                                                          run_seed=run_seed)
-            host, port = address.endpoints["truth"]
-            self.truth: TruthClient = TruthClient.connect(host, port, client_name, token=token, timeout_s=timeout_s,
-                                                          run_seed=run_seed)
-        except BaseException:
-            self.close()
-            raise
-        self.models = {name: c.model for name, c in self.clients.items()}
-
-    def capture(self, sensor: str, request_id: int, t_s: float, T_scene_sensor: np.ndarray,
-                velocity_m_per_s=None, angular_rate_rad_per_s=None):
-        position_m, q = transform_to_pose(T_scene_sensor)
-        return self.clients[sensor].capture(request_id, float(t_s), position_m.tolist(), q.tolist(),
-                                            velocity_m_per_s=velocity_m_per_s,
-                                            angular_rate_rad_per_s=angular_rate_rad_per_s)
-
-    def close(self) -> None:
-        for c in list(self.clients.values()) + [getattr(self, "truth", None)]:
-            if c is not None:
-                try:
-                    c.close()
-                except OSError:
-                    pass
 
 
 def plan_overran(tf_s: float, remaining_s: float) -> bool:

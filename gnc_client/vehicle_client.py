@@ -8,7 +8,6 @@ identical measurements. Neither exposes the truth.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 

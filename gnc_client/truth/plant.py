@@ -37,9 +37,9 @@ from ..dynamics import T_scene_sensor as truth_T_scene_sensor
 from ..imu import Imu, ImuParams
 from ..star_tracker import StarTracker, StarTrackerParams
 from .score import touchdown_truth, verdict
+from .sensor_link import CAPTURE_SENSORS
 from .vehicle import draw_vehicle, nominal_vehicle
 
-CAPTURE_SENSORS = ("camera", "thermal", "lidar")
 #: Longest step one command may ask for: bounds the reply (IMU samples and frames) of one step.
 MAX_STEP_S = 10.0
 #: Handover estimate's attitude sigma (the approach gate's attitude knowledge).
@@ -127,7 +127,7 @@ class StepResult:
 class Plant:
     """One vehicle on one scene, reset with a run seed, stepped by actuator commands.
 
-    ``link`` is a :class:`gnc_client.loop.SensorLink` to the sensor server (frames, truth heights
+    ``link`` is a :class:`gnc_client.truth.sensor_link.SensorLink` to the sensor server (frames, truth heights
     and the hazard truth for contact and scoring).
     """
 

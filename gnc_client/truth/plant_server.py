@@ -64,7 +64,7 @@ def _frames_field(frames) -> list:
 class PlantSession:
     """One flight-software session on one plant: request message in, reply message out.
 
-    ``link_factory(run_seed)`` opens a :class:`gnc_client.loop.SensorLink` to the sensor server
+    ``link_factory(run_seed)`` opens a :class:`gnc_client.truth.sensor_link.SensorLink` to the sensor server
     whose hellos carry ``run_seed`` (None: the session's first link, for the models and the scene).
     """
 
@@ -87,9 +87,11 @@ class PlantSession:
         """What the flight software may know before a run: its nominal models (hello's ``model``)."""
         s, p = self.scene, self.plant
         v = p.nominal_vehicle
-        from ..dynamics import gravitational_acceleration_m_per_s2
+        from ..dynamics import gravitational_acceleration_m_per_s2, non_thrust_acceleration_m_per_s2
 
         g = gravitational_acceleration_m_per_s2(p.nominal_target_m, p.gravity)
+        # what a plumb line at the target measures: gravitation plus the centrifugal term
+        g_eff = non_thrust_acceleration_m_per_s2(p.nominal_target_m, np.zeros(3), p.gravity)
         sensors = {}
         for name in CAPTURE_SENSORS:
             sec = getattr(s.sensors, name)
@@ -108,6 +110,7 @@ class PlantSession:
                         "attitude_rate_max_rad_per_s": v.attitude_rate_max_rad_per_s,
                         "heading_scene": list(v.heading_scene)},
             "gravity_at_target_m_per_s2": [float(x) for x in np.asarray(g).reshape(3)],
+            "effective_gravity_at_target_m_per_s2": [float(x) for x in np.asarray(g_eff).reshape(3)],
             "rotation_rate_scene_rad_per_s": [float(x) for x in p.gravity.rotation_rate_scene_rad_per_s],
             "nominal_target_m": [float(x) for x in p.nominal_target_m],
             "requirements": {"landing_radius_m": R.landing_radius_m,
@@ -326,7 +329,7 @@ def _send(conn: socket.socket, c: Connection, msg) -> None:
 def main_plant(argv: list[str]) -> int:
     from ..embedded_server import EmbeddedServer, ServerAddress
     from ..land_cli import _seed, _terminate_cleanly
-    from ..loop import SensorLink
+    from .sensor_link import SensorLink
 
     p = argparse.ArgumentParser(prog="tigerstripe plant", description="Serve the vehicle socket: the truth side "
                                 "of a landing, for any flight software (protocol/SPEC.md section 10).")

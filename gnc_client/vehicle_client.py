@@ -7,14 +7,17 @@ identical measurements. Neither exposes the truth.
 """
 from __future__ import annotations
 
+import collections
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from protocol.errors import RemoteError, RequestError
-from protocol.messages import PriorMapRequest
-from protocol.vehicle import (VEHICLE_SOCKET, ResetRequest, ScoreRequest, StepRequest, VehicleCaptureRequest,
-                              frame_from_entry)
+from protocol import errors as E
+from protocol.errors import ProtocolError, RemoteError, RequestError
+from protocol.messages import ErrorReply, PriorMapRequest
+from protocol.vehicle import (VEHICLE_SOCKET, CommandRequest, MeasurementsPush, ResetRequest, ScoreRequest,
+                              StepRequest, VehicleCaptureRequest, frame_from_entry)
 
 from .client import Frame, PriorMap, _Client
 
@@ -94,8 +97,19 @@ class _VehicleApi:
         self._next_id += 1
         return self._next_id
 
-    def reset(self, seed: int | None = None) -> dict:
-        return decode_reset(self.request(ResetRequest(id=self._id(), seed=seed)))
+    def reset(self, seed: int | None = None, realtime: bool = False) -> dict:
+        """A new run; ``realtime``: the plant then advances on the wall clock (socket only), takes
+        :meth:`command` and pushes what falls due (:meth:`measurements`)."""
+        return decode_reset(self.request(ResetRequest(id=self._id(), seed=seed, realtime=realtime or None)))
+
+    def command(self, thrust_N: float, attitude_wxyz=None, body_rate_rad_per_s=None, t_s: float | None = None) -> dict:
+        """Real time: the command the plant applies from its next tick; ``t_s`` the time it is meant for."""
+        reply = self.request(CommandRequest(
+            id=self._id(), thrust_N=float(thrust_N),
+            attitude_wxyz=None if attitude_wxyz is None else tuple(float(x) for x in attitude_wxyz),
+            body_rate_rad_per_s=None if body_rate_rad_per_s is None else tuple(float(x) for x in body_rate_rad_per_s),
+            t_s=None if t_s is None else float(t_s)))
+        return {"t_s": reply.t_s, "late": reply.late}
 
     def step(self, thrust_N: float, duration_s: float, attitude_wxyz=None, body_rate_rad_per_s=None) -> Measurements:
         return decode_step(self.request(StepRequest(
@@ -124,13 +138,67 @@ class _VehicleApi:
 
 
 class VehicleClient(_VehicleApi, _Client):
-    """A blocking client of the vehicle socket: ``VehicleClient.connect(host, port, name, token=...)``."""
+    """A blocking client of the vehicle socket: ``VehicleClient.connect(host, port, name, token=...)``.
+
+    In a real-time run the plant's pushed measurements arriving between a request and its reply
+    are kept, in order, for :meth:`measurements` (at most ``PUSH_QUEUE_MAX``; older ones are
+    dropped and counted in ``pushes_dropped``).
+    """
 
     _socket_kind = VEHICLE_SOCKET
+    PUSH_QUEUE_MAX = 10_000
 
     def _check_sensor(self, sensor: str) -> None:
         if sensor != VEHICLE_SOCKET:
             raise ValueError(f"{self.where} serves {sensor!r}, not the vehicle socket")
+
+    def _pushes(self) -> collections.deque:
+        if not hasattr(self, "_push_queue"):
+            self._push_queue = collections.deque()
+            self.pushes_dropped = 0
+        return self._push_queue
+
+    def _keep(self, msg) -> None:
+        q = self._pushes()
+        if len(q) >= self.PUSH_QUEUE_MAX:
+            q.popleft()
+            self.pushes_dropped += 1
+        q.append(msg)
+
+    def request(self, msg):
+        if self.hello is None:          # the hello itself: no pushes yet
+            return super().request(msg)
+        self.send(msg)
+        while True:
+            reply = self.receive()
+            if isinstance(reply, MeasurementsPush):
+                self._keep(reply)
+                continue
+            if isinstance(reply, ErrorReply):
+                if reply.code in E.FATAL_CODES:
+                    self.close()
+                raise RemoteError(reply.code, reply.message, reply.id)
+            if reply.id != msg.id:
+                self.close()
+                raise ProtocolError(E.BAD_STATE, f"{self.where} answered request {msg.id} with id {reply.id}")
+            return reply
+
+    def measurements(self, timeout_s: float | None = None) -> Measurements:
+        """Real time: the next pushed tick of measurements (waits up to ``timeout_s``)."""
+        q = self._pushes()
+        deadline = time.monotonic() + (self.timeout_s if timeout_s is None else timeout_s)
+        while not q:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise TimeoutError(f"{self.where}: no measurements within {timeout_s} s")
+            msg = self.receive(timeout_s=remaining)
+            if isinstance(msg, MeasurementsPush):
+                q.append(msg)
+            elif isinstance(msg, ErrorReply):
+                raise RemoteError(msg.code, msg.message, msg.id)
+            else:
+                raise ProtocolError(E.BAD_STATE, f"{self.where} sent {msg.op} with no request outstanding")
+        return decode_step(q.popleft())
 
 
 class InProcessVehicle(_VehicleApi):

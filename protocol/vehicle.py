@@ -8,6 +8,8 @@ The same framing, hello, token and error rules as the sensor sockets; these ops 
     capture {id, sensor, gimbal_wxyz?}                    -> frame (as the sensor sockets' frame)
     prior_map {as on the camera socket}                   -> prior_map
     score   {id, estimate_position_m?, estimate_velocity_m_per_s?} -> score {id, success, ...}
+    command {id, thrust_N, attitude_wxyz? | body_rate_rad_per_s?, t_s?} -> command {id, t_s, late}  (real time)
+    (pushed, real time)                                   measurements {id: 0, as step}
 
 Requests validate themselves (bad_field names the op, the field, the rule and the value);
 the plant checks what needs its state (thrust bounds, whole ticks, a step before reset).
@@ -38,11 +40,44 @@ class ResetRequest(Message):
     op: ClassVar[str] = "reset"
     id: int
     seed: int | None = None
+    # true: the run advances on the wall clock and the plant pushes measurements (SPEC.md 11.8)
+    realtime: bool | None = None
 
     def __post_init__(self):
         _set(self, "id", check_int(self.op, "id", self.id))
         if self.seed is not None:
             _set(self, "seed", check_int(self.op, "seed", self.seed, 0, SEED_MAX))
+        if self.realtime is not None and not isinstance(self.realtime, bool):
+            raise _bad(self.op, "realtime", "must be true or false", self.realtime)
+
+
+@dataclass(frozen=True)
+class CommandRequest(Message):
+    """Real time: the actuator command the plant applies from its next tick until the next command.
+
+    ``t_s``: the simulation time the flight software meant it for; one behind the plant is late.
+    """
+
+    op: ClassVar[str] = "command"
+    id: int
+    thrust_N: float
+    attitude_wxyz: tuple[float, float, float, float] | None = None
+    body_rate_rad_per_s: tuple[float, float, float] | None = None
+    t_s: float | None = None
+
+    def __post_init__(self):
+        op = self.op
+        _set(self, "id", check_int(op, "id", self.id))
+        _set(self, "thrust_N", check_float(op, "thrust_N", self.thrust_N))
+        if self.thrust_N < 0:
+            raise _bad(op, "thrust_N", "must be >= 0", self.thrust_N)
+        if self.attitude_wxyz is not None and self.body_rate_rad_per_s is not None:
+            raise _bad(op, "attitude_wxyz", "give attitude_wxyz or body_rate_rad_per_s, not both", "both")
+        if self.attitude_wxyz is not None:
+            _set(self, "attitude_wxyz", check_quaternion(op, "attitude_wxyz", self.attitude_wxyz))
+        _set(self, "body_rate_rad_per_s", _optional_vec(op, "body_rate_rad_per_s", self.body_rate_rad_per_s, 3))
+        if self.t_s is not None:
+            _set(self, "t_s", check_float(op, "t_s", self.t_s))
 
 
 @dataclass(frozen=True)
@@ -178,6 +213,29 @@ class StepReply(Message):
 
 
 @dataclass(frozen=True)
+class MeasurementsPush(StepReply):
+    """Real time: what fell due in one tick, pushed by the plant unasked (id 0; SPEC.md 11.8)."""
+
+    op: ClassVar[str] = "measurements"
+
+
+@dataclass(frozen=True)
+class CommandReply(Message):
+    """Real time: the command is taken; ``t_s`` is the plant's time, ``late`` whether it came late."""
+
+    op: ClassVar[str] = "command"
+    id: int
+    t_s: float
+    late: bool
+
+    def __post_init__(self):
+        _set(self, "id", check_int(self.op, "id", self.id))
+        _set(self, "t_s", check_float(self.op, "t_s", self.t_s))
+        if not isinstance(self.late, bool):
+            raise _bad(self.op, "late", "must be true or false", self.late)
+
+
+@dataclass(frozen=True)
 class ScoreReply(Message):
     """The truth verdict: success and its reasons, distance to the nominal target, touchdown state."""
 
@@ -230,12 +288,15 @@ def frame_from_entry(entry: dict) -> Frame:
 
 #: op -> class, as the plant reads them.
 VEHICLE_REQUESTS: dict[str, type[Message]] = {
-    c.op: c for c in (ResetRequest, StepRequest, VehicleCaptureRequest, PriorMapRequest, ScoreRequest)
+    c.op: c for c in (ResetRequest, StepRequest, CommandRequest, VehicleCaptureRequest, PriorMapRequest, ScoreRequest)
 }
 #: op -> class, as the flight software reads them (frame and prior_map as on the sensor sockets).
-VEHICLE_REPLIES: dict[str, type[Message]] = {c.op: c for c in (ResetReply, StepReply, Frame, PriorMapReply, ScoreReply)}
-VEHICLE_REPLY_TO = {"reset": "reset", "step": "step", "capture": "frame", "prior_map": "prior_map", "score": "score"}
+VEHICLE_REPLIES: dict[str, type[Message]] = {
+    c.op: c for c in (ResetReply, StepReply, CommandReply, MeasurementsPush, Frame, PriorMapReply, ScoreReply)
+}
+VEHICLE_REPLY_TO = {"reset": "reset", "step": "step", "command": "command", "capture": "frame",
+                    "prior_map": "prior_map", "score": "score"}
 
-__all__ = ["VEHICLE_SOCKET", "ResetRequest", "StepRequest", "VehicleCaptureRequest", "ScoreRequest", "ResetReply",
-           "StepReply", "ScoreReply", "VEHICLE_REQUESTS", "VEHICLE_REPLIES", "VEHICLE_REPLY_TO", "frame_entry",
+__all__ = ["VEHICLE_SOCKET", "ResetRequest", "StepRequest", "CommandRequest", "VehicleCaptureRequest", "ScoreRequest",
+           "ResetReply", "StepReply", "CommandReply", "MeasurementsPush", "ScoreReply", "VEHICLE_REQUESTS", "VEHICLE_REPLIES", "VEHICLE_REPLY_TO", "frame_entry",
            "frame_from_entry"]

@@ -1,7 +1,7 @@
 """The vehicle socket: the plant served over TCP (SPEC.md section 10), and ``tigerstripe plant``.
 
     tigerstripe plant SCENE [--server HOST:BASEPORT] [--host 127.0.0.1] [--port P] [--seed N]
-                            [--token-file F] [--max-sessions 4] [--idle-timeout-s 300]
+                            [--token-file F] [--max-sessions 4] [--idle-timeout-s 300] [--realtime]
 
 Each connection is one session with its own plant (so several flight-software instances can fly
 on one plant daemon); ``reset`` starts a run with a seed, which also keys the sensor noise the
@@ -28,8 +28,8 @@ from protocol import errors as E
 from protocol.connection import NEED_DATA, Connection, ConnectionClosed, Role
 from protocol.errors import LocalStateError, ProtocolError, RequestError
 from protocol.messages import PROTOCOL_VERSION, ErrorReply, Hello, HelloReply, PriorMapReply, PriorMapRequest
-from protocol.vehicle import (VEHICLE_SOCKET, ResetReply, ResetRequest, ScoreReply, ScoreRequest, StepReply,
-                              StepRequest, VehicleCaptureRequest, frame_entry)
+from protocol.vehicle import (VEHICLE_SOCKET, CommandReply, CommandRequest, MeasurementsPush, ResetReply, ResetRequest,
+                              ScoreReply, ScoreRequest, StepReply, StepRequest, VehicleCaptureRequest, frame_entry)
 from scenes.schema import Scene
 
 from .plant import CAPTURE_SENSORS, MAX_STEP_S, ActuatorCommand, Plant, PlantError
@@ -68,16 +68,31 @@ class PlantSession:
     whose hellos carry ``run_seed`` (None: the session's first link, for the models and the scene).
     """
 
-    def __init__(self, scene: Scene, link_factory, target_xy_m=None):
+    def __init__(self, scene: Scene, link_factory, target_xy_m=None, realtime: bool = False):
         self.scene = scene
+        self.default_realtime = bool(realtime)      # for a reset that does not say
         self._link_factory = link_factory
         self._link = link_factory(None)
         self._target_xy_m = target_xy_m
         self.plant = Plant(scene, self._link, target_xy_m=target_xy_m)
         self._model = self._static_model()
+        # Real time (SPEC.md 11.8): the socket adapter sets ``push`` to send unasked messages;
+        # the ticker thread steps the plant on the wall clock with the latest command.
+        self.push = None
+        self._lock = threading.Lock()
+        self._ticker: threading.Thread | None = None
+        self._running = threading.Event()
+        self._command: ActuatorCommand | None = None
+        self._pending_events: list = []
+        self.deadline_misses = 0
 
     def close(self) -> None:
+        self._stop_realtime()
         self._link.close()
+
+    @property
+    def realtime(self) -> bool:
+        return self._running.is_set()
 
     @property
     def model(self) -> dict:
@@ -130,15 +145,23 @@ class PlantSession:
             if isinstance(msg, ResetRequest):
                 return self._reset(msg)
             if isinstance(msg, StepRequest):
-                return self._step(msg)
+                if self.realtime:
+                    raise PlantError("bad_state", "step: this run advances on the wall clock (reset with realtime); "
+                                                  "send command")
+                with self._lock:
+                    return self._step(msg)
+            if isinstance(msg, CommandRequest):
+                return self._realtime_command(msg)
             if isinstance(msg, VehicleCaptureRequest):
-                frame = self.plant.capture(msg.sensor, msg.gimbal_wxyz)
+                with self._lock:
+                    frame = self.plant.capture(msg.sensor, msg.gimbal_wxyz)
                 m = _frame_message(frame)
                 return type(m)(id=msg.id, t_s=m.t_s, frame_index=m.frame_index, sensor=m.sensor, fields=m.fields)
             if isinstance(msg, PriorMapRequest):
                 return self._prior_map(msg)
             if isinstance(msg, ScoreRequest):
-                out = self.plant.score(msg.estimate_position_m, msg.estimate_velocity_m_per_s)
+                with self._lock:
+                    out = self.plant.score(msg.estimate_position_m, msg.estimate_velocity_m_per_s)
                 fields = {k: v for k, v in out.items() if k not in ("success", "landed") and v is not None}
                 return ScoreReply(id=msg.id, success=bool(out["success"]), landed=bool(out["landed"]), fields=fields)
         except PlantError as exc:
@@ -147,6 +170,11 @@ class PlantSession:
 
     def _reset(self, msg: ResetRequest) -> ResetReply:
         seed = self.scene.seed if msg.seed is None else msg.seed
+        realtime = self.default_realtime if msg.realtime is None else msg.realtime
+        if realtime and self.push is None:
+            raise PlantError("bad_field", "reset.realtime: a real-time run needs the socket (the plant pushes its "
+                                          "measurements); in process, step in lockstep")
+        self._stop_realtime()
         # a new run: the sensor server keys this run's noise by its seed
         self._link.close()
         self._link = self._link_factory(seed)
@@ -158,9 +186,78 @@ class PlantSession:
                     "attitude_wxyz": [float(x) for x in h["attitude_wxyz"]],
                     "position_sigma_m": h["position_sigma_m"], "velocity_sigma_m_per_s": h["velocity_sigma_m_per_s"],
                     "attitude_sigma_rad": h["attitude_sigma_rad"]}
-        return ResetReply(id=msg.id, t_s=out["t_s"], seed=out["seed"],
-                          fields={"handover": handover, "frames": _frames_field(out["frames"]),
-                                  "nominal_target_m": [float(x) for x in out["nominal_target_m"]]})
+        reply = ResetReply(id=msg.id, t_s=out["t_s"], seed=out["seed"],
+                           fields={"handover": handover, "frames": _frames_field(out["frames"]),
+                                   "nominal_target_m": [float(x) for x in out["nominal_target_m"]],
+                                   "realtime": realtime})
+        if realtime:
+            self._start_realtime()
+        return reply
+
+    # ------------------------------------------------------------------ real time
+    def _start_realtime(self) -> None:
+        """Hover thrust until the first command: the engine keeps its state at the gate."""
+        hover_N = float(self.plant.truth.thrust_N)
+        self._command = ActuatorCommand(hover_N, tuple(float(x) for x in self.plant.truth.attitude_wxyz))
+        self._pending_events = []
+        self.deadline_misses = 0
+        self._running.set()
+        self._ticker = threading.Thread(target=self._tick_on_the_wall_clock, daemon=True)
+        self._ticker.start()
+
+    def _stop_realtime(self) -> None:
+        self._running.clear()
+        if self._ticker is not None and self._ticker is not threading.current_thread():
+            self._ticker.join(timeout=5.0)
+        self._ticker = None
+
+    def _realtime_command(self, msg: CommandRequest) -> CommandReply:
+        if not self.realtime:
+            raise PlantError("bad_state", "command: only in a real-time run (reset with realtime true); "
+                                          "in lockstep, send step")
+        cmd = ActuatorCommand(msg.thrust_N, msg.attitude_wxyz, msg.body_rate_rad_per_s).checked(
+            self.plant.nominal_vehicle.thrust_max_N)
+        with self._lock:
+            now = self.plant.truth.t_s
+            late = msg.t_s is not None and msg.t_s < now - self.plant.dt_s + 1e-9
+            if late:
+                self._pending_events.append({"t_s": now, "kind": "late_command", "command_t_s": msg.t_s,
+                                             "late_by_s": now - msg.t_s})
+            self._command = cmd
+        return CommandReply(id=msg.id, t_s=now, late=bool(late))
+
+    def _tick_on_the_wall_clock(self) -> None:
+        dt = self.plant.dt_s
+        next_t = time.monotonic()
+        while self._running.is_set():
+            next_t += dt
+            wait = next_t - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            with self._lock:
+                if not self._running.is_set() or self.plant.done:
+                    break
+                behind_s = time.monotonic() - next_t
+                if behind_s > dt:
+                    self.deadline_misses += 1
+                    self._pending_events.append({"t_s": self.plant.truth.t_s, "kind": "deadline_miss",
+                                                 "behind_s": behind_s})
+                    next_t = time.monotonic()       # catch up: never run faster than real time after a stall
+                reply = self._step(StepRequest(id=0, thrust_N=self._command.thrust_N, duration_s=dt,
+                                               attitude_wxyz=self._command.attitude_wxyz,
+                                               body_rate_rad_per_s=self._command.body_rate_rad_per_s))
+                events = reply.fields.get("events", []) + self._pending_events
+                self._pending_events = []
+                push = MeasurementsPush(**{f: getattr(reply, f) for f in (
+                    "id", "t_s", "imu_count", "imu_t_s", "imu_delta_v_body_m_per_s", "imu_delta_angle_body_rad",
+                    "star_tracker", "frames", "contact", "done")}, fields={**reply.fields, "events": events})
+            try:
+                self.push(push)
+            except OSError:
+                break
+            if push.done:
+                break
+        self._running.clear()
 
     def _step(self, msg: StepRequest) -> StepReply:
         r = self.plant.step(ActuatorCommand(msg.thrust_N, msg.attitude_wxyz, msg.body_rate_rad_per_s), msg.duration_s)
@@ -259,24 +356,30 @@ class PlantServer:
     def _serve_connection(self, conn: socket.socket, peer) -> None:
         session = None
         c = Connection(Role.SERVER, sensor=VEHICLE_SOCKET, token=self._token, max_frame_bytes=MAX_REQUEST_BYTES)
+        send_lock = threading.Lock()     # replies and real-time pushes share the socket
+
+        def send(msg) -> None:
+            with send_lock:
+                _send(conn, c, msg)
+
         try:
             deadline = time.monotonic() + HELLO_TIMEOUT_S
             while True:
                 try:
                     ev = c.next_event()
                 except RequestError as exc:
-                    _send(conn, c, Connection.error_reply(exc))
+                    send(Connection.error_reply(exc))
                     continue
                 except ProtocolError as exc:
                     self.log("protocol_error", peer=peer[0], code=exc.code)
-                    _send(conn, c, Connection.error_reply(exc))
+                    send(Connection.error_reply(exc))
                     return
                 if ev is NEED_DATA:
                     wait = deadline - time.monotonic()
                     if wait <= 0:
                         what = ("no hello" if session is None else
                                 "an unfinished frame" if c.buffered_bytes else "an idle connection")
-                        _send(conn, c, ErrorReply(id=None, code=E.TIMEOUT, message=f"closed: {what} past its time limit"))
+                        send(ErrorReply(id=None, code=E.TIMEOUT, message=f"closed: {what} past its time limit"))
                         return
                     conn.settimeout(wait)
                     try:
@@ -291,7 +394,8 @@ class PlantServer:
                     return
                 if isinstance(ev, Hello):
                     session = self._factory()
-                    _send(conn, c, HelloReply(protocol=PROTOCOL_VERSION, sensor=VEHICLE_SOCKET,
+                    session.push = send
+                    send(HelloReply(protocol=PROTOCOL_VERSION, sensor=VEHICLE_SOCKET,
                                               server="tigerstripe-plant", model=session.model))
                 else:
                     try:
@@ -302,7 +406,7 @@ class PlantServer:
                         self.log("internal_error", op=ev.op, error=f"{type(exc).__name__}: {exc}")
                         reply = ErrorReply(id=getattr(ev, "id", None), code=E.INTERNAL,
                                            message=f"{type(exc).__name__}: {exc}")
-                    _send(conn, c, reply)
+                    send(reply)
                 deadline = time.monotonic() + self.idle_timeout_s
         except (OSError, LocalStateError) as exc:
             self.log("connection_error", peer=peer[0], error=str(exc))
@@ -340,6 +444,8 @@ def main_plant(argv: list[str]) -> int:
     p.add_argument("--seed", type=_seed, help="the embedded sensor server's terrain seed (default: the scene's)")
     p.add_argument("--token-file", help="file holding the token every hello must carry (mode 0600)")
     p.add_argument("--max-sessions", type=int, default=DEFAULT_MAX_SESSIONS, help="concurrent sessions (default 4)")
+    p.add_argument("--realtime", action="store_true",
+                   help="runs advance on the wall clock (hardware in the loop) unless a reset says otherwise")
     p.add_argument("--idle-timeout-s", type=float, default=DEFAULT_IDLE_TIMEOUT_S,
                    help="close a session idle this long (default 300)")
     a = p.parse_args(argv)
@@ -365,7 +471,7 @@ def main_plant(argv: list[str]) -> int:
     try:
         def session():
             return PlantSession(scene, lambda run_seed: SensorLink(address, client_name="tigerstripe-plant",
-                                                                   run_seed=run_seed))
+                                                                   run_seed=run_seed), realtime=a.realtime)
 
         server = PlantServer(session, host=a.host, port=a.port, token=token, max_sessions=a.max_sessions,
                              idle_timeout_s=a.idle_timeout_s)

@@ -208,7 +208,7 @@ def plot_campaign(records: list[dict], stats: dict, out_dir: Path) -> list[str]:
     path = out_dir / "campaign.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    written.append(str(path))
+    written.append(path.name)   # relative to the campaign directory: no machine path in the record
     return written
 
 

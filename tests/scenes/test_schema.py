@@ -118,7 +118,7 @@ def test_every_key_carries_a_unit_or_is_dimensionless():
     unit = re.compile(r"_(m|s|deg|K|kg|N|per_km2|hz|px|um|W|e|e_per_s|m_per_s|W_per_m2|m_per_s2|rad_per_s|mrad|arcsec|ppm)$|_per_sqrt_hz$")
     dimensionless = {
         "name", "seed", "description", "base", "hurst", "erosion_iterations", "erosion_rate", "path", "law",
-        "rock_area_fraction", "power_exponent", "height_ratio", "planted", "snow_albedo", "ice_albedo",
+        "rock_area_fraction", "thrust_scale_sigma", "dispersion", "power_exponent", "height_ratio", "planted", "snow_albedo", "ice_albedo",
         "block_albedo", "albedo_noise", "upper_flank_fraction", "floor_ridge_count", "dome_count", "levels",
         "enabled", "auto_exposure", "quantum_efficiency", "bits", "supersample", "shadows", "emissivity",
         "mode", "subrays", "return_mode", "dropout_probability", "intervals", "discretization", "detector",

@@ -45,7 +45,8 @@ def _terminate_cleanly() -> None:
 
 def main_land(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="tigerstripe land", description="Fly one closed-loop landing (Algorithm 1).")
-    p.add_argument("scene", nargs="?", default=str(DEFAULT_SCENE), help="scene TOML (default: baghdad_sulcus)")
+    p.add_argument("scene", nargs="?", default=str(DEFAULT_SCENE),
+                   help="scene TOML file, or a shipped scene by name (e.g. test_small; default: baghdad_sulcus)")
     p.add_argument("--server", help="use a running sensor server HOST:BASEPORT instead of an embedded one")
     p.add_argument("--token-file", help="file holding the server's token")
     p.add_argument("--seed", type=_seed, help="run seed (default: the scene's)")

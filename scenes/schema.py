@@ -676,15 +676,31 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
     return scene
 
 
+def shipped_scenes() -> list[str]:
+    """Names of the scenes shipped with the package (``scenes/*.toml``), for ``land NAME`` and error messages."""
+    return sorted(f.stem for f in SCENES_DIR.glob("*.toml"))
+
+
+def resolve_scene_path(path: str | Path) -> Path:
+    """A scene file as given, else a shipped scene by file name or by name: ``test_small`` -> scenes/test_small.toml.
+
+    Only a bare name (no directory part) that names no file here falls back to the shipped scenes.
+    """
+    p = Path(path)
+    if p.exists() or p.is_absolute() or p.parent != Path("."):
+        return p
+    shipped = SCENES_DIR / (p.name if p.name.endswith(".toml") else f"{p.name}.toml")
+    return shipped if shipped.is_file() else p
+
+
 def load_scene(path: str | Path | None = None) -> Scene:
-    """Read and validate a scene file (default: the Baghdad Sulcus scene)."""
-    p = Path(path) if path is not None else DEFAULT_SCENE
-    if not p.exists() and not p.is_absolute() and (SCENES_DIR / p.name).exists() and p.parent == Path("."):
-        p = SCENES_DIR / p.name
+    """Read and validate a scene file (default: the Baghdad Sulcus scene), or a shipped scene by name."""
+    p = resolve_scene_path(path) if path is not None else DEFAULT_SCENE
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:
-        raise SceneError(f"{p}: scene file not found") from None
+        raise SceneError(f"{p}: scene file not found (a bare name picks a shipped scene: "
+                         f"{', '.join(shipped_scenes())})") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(f"{p}: cannot read scene file: {exc}") from None
     scene = parse_scene(text, str(p.resolve()))

@@ -5,6 +5,7 @@ import re
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import pytest
 
@@ -94,6 +95,26 @@ def test_not_toml_and_missing_file(tmp_path):
         load_scene(bad)
     with pytest.raises(SceneError, match="not found"):
         load_scene(tmp_path / "absent.toml")
+
+
+def test_a_bare_name_picks_the_shipped_scene_from_any_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for given in ("test_small", "test_small.toml"):
+        scene = load_scene(given)
+        assert Path(scene.source_path) == SMALL.resolve()
+        assert scene.source_label == "test_small.toml"
+    # A file here wins over the shipped scene of the same name.
+    (tmp_path / "test_small.toml").write_text(_replace(small_text(), 'name = "test_small"', 'name = "mine"'))
+    assert load_scene("test_small.toml").scene.name == "mine"
+    assert load_scene("test_small").scene.name == "test_small"   # no file named exactly that here
+    # No match: the error names what was given and lists every shipped scene.
+    with pytest.raises(SceneError, match="no_such_site: scene file not found") as info:
+        load_scene("no_such_site")
+    for f in SCENES_DIR.glob("*.toml"):
+        assert f.stem in str(info.value)
+    # A path with a directory part never falls back to the shipped scenes.
+    with pytest.raises(SceneError, match="not found"):
+        load_scene(Path("elsewhere") / "test_small.toml")
 
 
 def test_recommended_range_warns_but_loads():

@@ -31,7 +31,8 @@ def _usage() -> str:
     lines = [f"usage: tigerstripe <command> [options]   (tigerstripe {__version__})", "", "commands:"]
     for name, (_, _, text) in SUBCOMMANDS.items():
         lines.append(f"  {name:<{width}}  {text}")
-    lines += ["", "Run 'tigerstripe <command> --help' for the options of a command."]
+    lines += ["", "Run 'tigerstripe <command> --help' for the options of a command, 'tigerstripe --version' for the version.",
+              "A scene is a TOML file or the name of a shipped scene (e.g. 'tigerstripe land test_small')."]
     return "\n".join(lines)
 
 
@@ -40,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args or args[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0
-    if args[0] == "--version":
+    if args[0] in ("--version", "-V"):
         print(f"tigerstripe {__version__}")
         return 0
     name, rest = args[0], args[1:]

@@ -3,12 +3,15 @@
 ``tigerstripe campaign SCENE --runs N [--workers K | --scheduler tcp://HOST:PORT]
 [--server HOST:BASEPORT] --out DIR``
 
-- Each run draws its own seed from the scene seed and the run index, and that
-  seed disperses the initial state, the sensor noise and (with an embedded
-  server per run) the terrain. On a shared server (``--server``) the terrain is
-  the server's, and the run seed travels in every hello: the daemon keys the
-  run's sensor noise, orbital DEM error and orbital image noise by it, so each
-  run still flies its own realisation of them (protocol/SPEC.md section 9).
+- Each run draws its own seed from the scene seed, the run index and the seed
+  set, and that seed disperses the initial state, the sensor noise and (with
+  an embedded server per run) the terrain. On a shared server (``--server``)
+  the terrain is the server's, and the run seed travels in every hello: the
+  daemon keys the run's sensor noise, orbital DEM error and orbital image
+  noise by it, so each run still flies its own realisation of them
+  (protocol/SPEC.md section 9). Two disjoint seed sets: ``tune`` (the
+  default, the seeds campaigns have always used, for choosing settings) and
+  ``eval`` (held out, for the figures a claim rests on; never tune on it).
 - Runs execute on a Dask LocalCluster (``--workers K``, one thread per
   worker process, because each run is already CPU-bound) or on an existing
   cluster (``--scheduler``). Dask was chosen over a process pool because the
@@ -20,7 +23,8 @@
   is recorded with ``failure_reason`` and never stops the campaign.
 - At the end ``DIR/summary.json`` and plots give the success rate, landing
   error percentiles and CEP, fuel, navigation error and the touchdown
-  dispersion.
+  dispersion, each rate with its Clopper-Pearson bound and each percentile
+  with its bootstrap bound (``*_ci95``, see :mod:`gnc_client.campaign_stats`).
 """
 from __future__ import annotations
 
@@ -39,12 +43,28 @@ import numpy as np
 from scenes.schema import load_scene, scene_identity
 from scenes.seeding import seed_sequence
 
+from .campaign_stats import METHODS, bootstrap_percentile_ci, clopper_pearson
+
 RESULTS_FILE = "results.jsonl"
+SEED_SETS = ("tune", "eval")
+DEFAULT_SEED_SET = "tune"
+# Evaluation seeds lie in [2**32, 2**63): tuning seeds are 32-bit, so the two sets can never share a seed,
+# and every seed stays inside the scene schema's range (and a signed 64-bit integer).
+_EVAL_SEED_BASE = 2**32
+_EVAL_SEED_SPAN = 2**63 - 2**32
 
 
-def run_seed(scene_seed: int, run_index: int) -> int:
-    """The seed of run ``run_index``: stable, independent of the worker and order."""
-    return int(seed_sequence(scene_seed, "campaign.run", run_index).generate_state(1, dtype=np.uint32)[0])
+def run_seed(scene_seed: int, run_index: int, seed_set: str = DEFAULT_SEED_SET) -> int:
+    """The seed of run ``run_index`` in ``seed_set``: stable, independent of the worker and order.
+
+    ``tune`` gives the 32-bit seeds campaigns have always used; ``eval`` a disjoint, held-out stream.
+    """
+    if seed_set == "tune":
+        return int(seed_sequence(scene_seed, "campaign.run", run_index).generate_state(1, dtype=np.uint32)[0])
+    if seed_set == "eval":
+        draw = int(seed_sequence(scene_seed, "campaign.run.eval", run_index).generate_state(1, dtype=np.uint64)[0])
+        return _EVAL_SEED_BASE + draw % _EVAL_SEED_SPAN
+    raise ValueError(f"seed set must be one of {', '.join(SEED_SETS)}, got {seed_set!r}")
 
 
 def read_results(out_dir: Path) -> list[dict]:
@@ -121,9 +141,17 @@ def execute_run(scene_path: str, run_index: int, seed: int, out_dir: str, server
 
 
 def campaign_statistics(records: list[dict], landing_radius_m: float) -> dict:
-    """Success rate, landing-error percentiles and CEP, fuel and nav error."""
+    """Success rate, landing-error percentiles and CEP, fuel and nav error, each with its 95 % bound.
+
+    Beside every rate ``X_rate`` is ``X_rate_ci95`` (Clopper-Pearson) and beside every percentile ``pNN``
+    is ``pNN_ci95`` (percentile bootstrap), both ``[lower, upper]`` or None where there are too few runs.
+    """
     n = len(records)
     ok = [r for r in records if r.get("success")]
+    landed = sum(1 for r in records if r.get("landed"))
+    # on a hazard: of the touchdowns whose safety the truth could judge
+    judged = [r for r in records if r.get("touchdown_on_hazard") is not None]
+    on_hazard = sum(1 for r in judged if r["touchdown_on_hazard"])
     errs = np.array([r["distance_to_nominal_m"] for r in records if r.get("distance_to_nominal_m") is not None],
                     float)
     precision = np.array([r["landing_error_m"] for r in records if r.get("landing_error_m") is not None], float)
@@ -136,31 +164,53 @@ def campaign_statistics(records: list[dict], landing_radius_m: float) -> dict:
     def pct(a, q):
         return float(np.percentile(a, q)) if a.size else None
 
+    def percentiles(a, figure, qs, **extra):
+        """{pNN, pNN_ci95} for each q, then max or other figures."""
+        out: dict[str, Any] = {}
+        for q in qs:
+            out[f"p{q}"] = pct(a, q)
+            out[f"p{q}_ci95"] = bootstrap_percentile_ci(a, q, figure)
+        out.update(extra)
+        return out
+
+    def rate(k, total):
+        return k / total if total else None
+
     reasons: dict[str, int] = {}
     for r in records:
         if not r.get("success"):
             key = str(r.get("failure_reason") or "missed requirements").split(":")[0]
             reasons[key] = reasons.get(key, 0) + 1
+    dist = percentiles(errs, "distance_to_nominal_m", (50, 90, 99), max=float(errs.max()) if errs.size else None)
     return {
         "runs": n,
         "successes": len(ok),
-        "success_rate": len(ok) / n if n else None,
-        "landed": sum(1 for r in records if r.get("landed")),
+        "success_rate": rate(len(ok), n),
+        "success_rate_ci95": clopper_pearson(len(ok), n),
+        "landed": landed,
+        "landed_rate": rate(landed, n),
+        "landed_rate_ci95": clopper_pearson(landed, n),
+        "touchdown_on_hazard": {"runs": len(judged), "count": on_hazard, "rate": rate(on_hazard, len(judged)),
+                                "rate_ci95": clopper_pearson(on_hazard, len(judged))},
         "landing_radius_m": landing_radius_m,
         # The requirement's figure: the touchdown's distance to the nominal (science) target.
-        "distance_to_nominal_m": {"p50": pct(errs, 50), "p90": pct(errs, 90), "p99": pct(errs, 99),
-                                  "max": float(errs.max()) if errs.size else None},
+        "distance_to_nominal_m": dist,
         # CEP about the nominal target: the radius holding half the touchdowns.
-        "cep_m": pct(errs, 50),
+        "cep_m": dist["p50"],
+        "cep_m_ci95": dist["p50_ci95"],
         # Precision: the distance to the final (possibly retargeted) target the lander flew to.
-        "landing_error_m": {"p50": pct(precision, 50), "p90": pct(precision, 90), "p99": pct(precision, 99),
-                             "max": float(precision.max()) if precision.size else None},
-        "fuel_used_kg": {"mean": float(fuel.mean()) if fuel.size else None, "p90": pct(fuel, 90)},
-        "nav_position_error_at_touchdown_m": {"p50": pct(nav, 50), "max": float(nav.max()) if nav.size else None},
+        "landing_error_m": percentiles(precision, "landing_error_m", (50, 90, 99),
+                                       max=float(precision.max()) if precision.size else None),
+        "fuel_used_kg": {"mean": float(fuel.mean()) if fuel.size else None,
+                         **percentiles(fuel, "fuel_used_kg", (90,))},
+        "nav_position_error_at_touchdown_m": percentiles(nav, "nav_position_error_at_touchdown_m", (50,),
+                                                         max=float(nav.max()) if nav.size else None),
         # the true touchdown against the true ground the last HDA map chose (runs with a choice)
-        "touchdown_from_chosen_ground_m": {"runs": int(ground.size), "p50": pct(ground, 50), "p90": pct(ground, 90),
-                                           "max": float(ground.max()) if ground.size else None},
+        "touchdown_from_chosen_ground_m": {"runs": int(ground.size),
+                                           **percentiles(ground, "touchdown_from_chosen_ground_m", (50, 90),
+                                                         max=float(ground.max()) if ground.size else None)},
         "failures": reasons,
+        "bounds": METHODS,
     }
 
 
@@ -194,7 +244,8 @@ def plot_campaign(records: list[dict], stats: dict, out_dir: Path) -> list[str]:
     ax.set_xlabel("x east [m]")
     ax.set_ylabel("y north [m]")
     ax.set_title("Touchdown dispersion")
-    ax.legend(loc="lower left", fontsize=7, framealpha=0.6)
+    if pts:
+        ax.legend(loc="lower left", fontsize=7, framealpha=0.6)
     ax = axes[1]
     errs = [r["distance_to_nominal_m"] for r in records if r.get("distance_to_nominal_m") is not None]
     if errs:
@@ -214,8 +265,14 @@ def plot_campaign(records: list[dict], stats: dict, out_dir: Path) -> list[str]:
 
 def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int = 1, scheduler: str | None = None,
                  server: str | None = None, progress: bool = True,
-                 submit: Callable | None = None) -> dict:
-    """Run (or resume) a campaign; returns the statistics written to summary.json."""
+                 submit: Callable | None = None, seed_set: str = DEFAULT_SEED_SET) -> dict:
+    """Run (or resume) a campaign; returns the statistics written to summary.json.
+
+    Each run index is recorded once, by this process: a run that Dask reschedules after losing its
+    worker is written when it finishes, and a resumed campaign skips the indices already recorded.
+    """
+    if seed_set not in SEED_SETS:
+        raise ValueError(f"--seed-set must be one of {', '.join(SEED_SETS)}, got {seed_set!r}")
     if runs < 1:
         raise ValueError(f"--runs must be >= 1, got {runs}")
     if workers < 1:
@@ -225,7 +282,13 @@ def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int =
     identity = scene_identity(scene)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    done = {int(r["run"]) for r in read_results(out)}
+    existing = read_results(out)
+    # Records from before seed sets were named are all of the tuning set.
+    other = sorted({str(r.get("seed_set", "tune")) for r in existing} - {seed_set})
+    if other:
+        raise ValueError(f"{out / RESULTS_FILE}: holds runs of seed set {', '.join(other)}; resuming it with "
+                         f"--seed-set {seed_set} would mix the sets (use another --out)")
+    done = {int(r["run"]) for r in existing}
     todo = [i for i in range(runs) if i not in done]
     if progress:
         print(f"campaign: {runs} runs, {len(done)} already done, {len(todo)} to go", file=sys.stderr)
@@ -240,20 +303,27 @@ def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int =
                                    dashboard_address=None, silence_logs=40)
             client = Client(cluster)
         try:
-            futures = [client.submit(execute_run, scene_path, i, run_seed(scene.seed, i), str(out), server,
-                                     identity["path"], identity["sha256"], key=f"landing-{i}-{run_seed(scene.seed, i)}", pure=False) for i in todo]
+            seeds = {i: run_seed(scene.seed, i, seed_set) for i in todo}
+            futures = [client.submit(execute_run, scene_path, i, seeds[i], str(out), server,
+                                     identity["path"], identity["sha256"], key=f"landing-{seed_set}-{i}-{seeds[i]}",
+                                     pure=False) for i in todo]
             bar = None
             if progress:
                 from tqdm import tqdm
 
                 bar = tqdm(total=len(futures), desc="campaign", unit="run", file=sys.stderr)
+            index_of = {fut.key: i for fut, i in zip(futures, todo)}
             for fut in as_completed(futures):
+                i = index_of[fut.key]
                 try:
                     record = fut.result()
-                except BaseException as exc:  # the worker itself died
-                    i = todo[futures.index(fut)]
-                    record = {"run": i, "seed": run_seed(scene.seed, i), "landed": False, "success": False,
+                except BaseException as exc:  # Dask gave up on the run (its workers kept dying)
+                    record = {"run": i, "seed": seeds[i], "landed": False, "success": False,
                               "failure_reason": f"worker lost: {type(exc).__name__}: {exc}"}
+                if i in done:
+                    continue
+                done.add(i)
+                record["seed_set"] = seed_set
                 append_result(out, record)
                 if bar is not None:
                     bar.update(1)
@@ -264,9 +334,12 @@ def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int =
             client.close()
             if cluster is not None:
                 cluster.close()
-    records = sorted(read_results(out), key=lambda r: r["run"])
-    records = [r for r in records if r["run"] < runs]
+    first: dict[int, dict] = {}
+    for r in read_results(out):  # the first record of each index counts, should a file hold two
+        first.setdefault(int(r["run"]), r)
+    records = [first[i] for i in sorted(first) if i < runs]
     stats = campaign_statistics(records, scene.requirements.landing_radius_m)
+    stats["seed_set"] = seed_set
     stats["scene"] = identity["path"]
     stats["scene_name"] = identity["name"]
     stats["scene_sha256"] = identity["sha256"]
@@ -277,8 +350,12 @@ def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int =
 
 def main_campaign(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="tigerstripe campaign", description=__doc__.split("\n\n")[0])
-    p.add_argument("scene", help="scene TOML file")
+    p.add_argument("scene", help="scene TOML file, or a shipped scene by name (e.g. test_small)")
     p.add_argument("--runs", type=int, required=True, help="number of landings")
+    p.add_argument("--seed-set", choices=SEED_SETS, default=DEFAULT_SEED_SET,
+                   help="run seeds: 'tune' (default; the seeds earlier campaigns used, so their figures "
+                        "reproduce) for choosing settings, or 'eval', a disjoint held-out stream for the "
+                        "figures a claim rests on")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--workers", type=int, default=1, help="LocalCluster worker processes (default 1)")
     g.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT")
@@ -292,6 +369,7 @@ def main_campaign(argv: list[str]) -> int:
 
     _terminate_cleanly()
     stats = run_campaign(a.scene, a.runs, a.out, workers=a.workers, scheduler=a.scheduler, server=a.server,
-                         progress=not a.quiet)
-    print(json.dumps({k: stats[k] for k in ("runs", "successes", "success_rate", "cep_m")}, default=_json_default))
+                         progress=not a.quiet, seed_set=a.seed_set)
+    print(json.dumps({k: stats[k] for k in ("runs", "successes", "success_rate", "success_rate_ci95", "cep_m",
+                                            "seed_set")}, default=_json_default))
     return 0

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from gnc_client.embedded_server import free_port_block
-from gnc_client.campaign import (append_result, campaign_statistics, execute_run, read_results, run_campaign,
-                                 run_seed)
+from gnc_client.campaign import (SEED_SETS, append_result, campaign_statistics, execute_run, read_results,
+                                 run_campaign, run_seed)
 from scenes.schema import SCENES_DIR, load_scene, scene_identity
 from sensor_server.app import build_backends
 from sensor_server.daemon import start_in_thread
@@ -32,6 +32,54 @@ def test_run_seeds_are_stable_and_distinct():
     seeds = [run_seed(7, i) for i in range(100)]
     assert seeds == [run_seed(7, i) for i in range(100)]
     assert len(set(seeds)) == 100
+
+
+def test_tuning_seeds_are_the_seeds_campaigns_always_used():
+    # The first runs of the test scene (seed 7) and the default scene's seed, as drawn before seed sets existed:
+    # seed_sequence(scene seed, "campaign.run", run) as one uint32.
+    from scenes.seeding import seed_sequence
+
+    for scene_seed in (7, load_scene(None).seed):
+        old = [int(seed_sequence(scene_seed, "campaign.run", i).generate_state(1, dtype=np.uint32)[0]) for i in range(50)]
+        assert [run_seed(scene_seed, i) for i in range(50)] == old
+        assert [run_seed(scene_seed, i, "tune") for i in range(50)] == old
+
+
+def test_tuning_and_evaluation_seed_streams_are_disjoint_and_deterministic():
+    n = 10_000
+    for scene_seed in (0, 7, 42, 2024, 2**31 - 1):
+        tune = [run_seed(scene_seed, i, "tune") for i in range(n)]
+        evals = [run_seed(scene_seed, i, "eval") for i in range(n)]
+        assert not set(tune) & set(evals), f"scene seed {scene_seed}: the streams share a seed"
+        assert len(set(evals)) == n          # 62 bits of draw: no repeats in practice
+        # By construction: tuning seeds are 32-bit, evaluation seeds from 2**32 to the schema's 2**63 - 1.
+        assert max(tune) < 2**32 <= min(evals) and max(evals) <= 2**63 - 1
+        assert evals[:100] == [run_seed(scene_seed, i, "eval") for i in range(100)]
+    # The eval stream of one scene seed does not reuse another's.
+    assert not {run_seed(7, i, "eval") for i in range(1000)} & {run_seed(8, i, "eval") for i in range(1000)}
+    with pytest.raises(ValueError, match="seed set must be one of tune, eval"):
+        run_seed(7, 0, "test")
+    assert SEED_SETS == ("tune", "eval")
+
+
+def test_an_evaluation_seed_is_a_valid_scene_seed():
+    from scenes.schema import replace_seed
+
+    scene = replace_seed(load_scene(SCENE), run_seed(7, 0, "eval"))
+    assert scene.seed == run_seed(7, 0, "eval")
+
+
+def test_resuming_with_another_seed_set_is_refused(tmp_path):
+    # Records from before seed sets were named count as the tuning set.
+    append_result(tmp_path, {"run": 0, "seed": run_seed(7, 0), "success": True})
+    with pytest.raises(ValueError, match=r"results\.jsonl: holds runs of seed set tune; resuming it with "
+                                         r"--seed-set eval would mix the sets"):
+        run_campaign(SCENE, runs=1, out_dir=tmp_path, seed_set="eval", progress=False)
+    with pytest.raises(ValueError, match="--seed-set must be one of tune, eval"):
+        run_campaign(SCENE, runs=1, out_dir=tmp_path, seed_set="evaluation", progress=False)
+    # The same set resumes: nothing left to run, the summary names the set.
+    stats = run_campaign(SCENE, runs=1, out_dir=tmp_path, seed_set="tune", progress=False)
+    assert stats["seed_set"] == "tune" and json.loads((tmp_path / "summary.json").read_text())["seed_set"] == "tune"
 
 
 def test_crashed_run_is_a_record_not_an_exception(tmp_path):
@@ -75,6 +123,7 @@ def test_campaign_runs_on_dask_resumes_and_keeps_finished_runs(tmp_path, shared_
     records = read_results(out)
     assert sorted(r["run"] for r in records) == [0, 1]
     assert all(r["seed"] == run_seed(load_scene(SCENE).seed, r["run"]) for r in records)
+    assert all(r["seed_set"] == "tune" for r in records)
     assert stats["runs"] == 2
     # Whatever the landings' outcome, each record is a full summary, never a crash.
     for r in records:

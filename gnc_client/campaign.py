@@ -40,7 +40,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from scenes.schema import load_scene, scene_identity
+from scenes.schema import SCENES_DIR, load_scene, scene_identity
 from scenes.seeding import seed_sequence
 
 from .campaign_stats import METHODS, bootstrap_percentile_ci, clopper_pearson
@@ -121,6 +121,11 @@ def execute_run(scene_path: str, run_index: int, seed: int, out_dir: str, server
     t0 = time.perf_counter()
     run_dir = Path(out_dir) / "runs" / f"run_{run_index:04d}"
     try:
+        # On a cluster the worker reads its own copy of the scene: it must be the campaign's.
+        found = load_scene(scene_path).source_sha256
+        if scene_sha256 is not None and found != scene_sha256:
+            raise ValueError(f"the scene {scene_path} on this worker has SHA-256 {found}, the campaign's is "
+                             f"{scene_sha256}")
         summary = run_landing(scene_path, seed=seed, out_dir=run_dir, server=server, progress=False, report=False,
                               scene_label=scene_label)
         record = dict(summary)
@@ -279,6 +284,9 @@ def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int =
         raise ValueError(f"--workers must be >= 1, got {workers}")
     scene = load_scene(scene_path)
     scene_path = str(Path(scene.source_path))
+    if Path(scene_path).parent == SCENES_DIR.resolve():
+        # A shipped scene goes by name, so that each worker reads the copy of its own installation.
+        scene_path = Path(scene_path).name
     identity = scene_identity(scene)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

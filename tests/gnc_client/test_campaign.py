@@ -89,6 +89,12 @@ def test_crashed_run_is_a_record_not_an_exception(tmp_path):
     assert rec["failure_reason"].startswith("crashed:")
 
 
+def test_a_worker_whose_scene_differs_records_the_run_as_failed_without_flying(tmp_path):
+    rec = execute_run(SCENE, 0, 1234, str(tmp_path), None, "test_small.toml", "0" * 64)
+    assert rec["success"] is False and "on this worker has SHA-256" in rec["failure_reason"]
+    assert not (tmp_path / "runs").exists()
+
+
 def test_torn_last_line_is_ignored_and_the_next_record_starts_clean(tmp_path):
     append_result(tmp_path, {"run": 0, "success": True})
     with open(tmp_path / "results.jsonl", "a") as f:

@@ -40,6 +40,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from protocol.tokens import read_token_file
 from scenes.schema import SCENES_DIR, load_scene, scene_identity
 from scenes.seeding import seed_sequence
 
@@ -110,11 +111,13 @@ def _json_default(o: Any):
 
 
 def execute_run(scene_path: str, run_index: int, seed: int, out_dir: str, server: str | None,
-                scene_label: str | None = None, scene_sha256: str | None = None) -> dict:
+                scene_label: str | None = None, scene_sha256: str | None = None,
+                token_file: str | None = None) -> dict:
     """Fly one landing; never raises: a failure becomes a record with its reason.
 
     ``scene_path`` is the file the worker loads; ``scene_label`` and ``scene_sha256`` are how the record
     names it (the path the user gave and the content digest, never an absolute machine path).
+    ``token_file`` is read on the worker, so the shared server's token never travels through Dask.
     """
     from .loop import run_landing  # imported in the worker
 
@@ -126,8 +129,9 @@ def execute_run(scene_path: str, run_index: int, seed: int, out_dir: str, server
         if scene_sha256 is not None and found != scene_sha256:
             raise ValueError(f"the scene {scene_path} on this worker has SHA-256 {found}, the campaign's is "
                              f"{scene_sha256}")
+        token = read_token_file(token_file) if token_file else None
         summary = run_landing(scene_path, seed=seed, out_dir=run_dir, server=server, progress=False, report=False,
-                              scene_label=scene_label)
+                              scene_label=scene_label, token=token)
         record = dict(summary)
     except BaseException as exc:  # a crashed run is data, not the end of the campaign
         record = {
@@ -270,7 +274,8 @@ def plot_campaign(records: list[dict], stats: dict, out_dir: Path) -> list[str]:
 
 def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int = 1, scheduler: str | None = None,
                  server: str | None = None, progress: bool = True,
-                 submit: Callable | None = None, seed_set: str = DEFAULT_SEED_SET) -> dict:
+                 submit: Callable | None = None, seed_set: str = DEFAULT_SEED_SET,
+                 token_file: str | None = None) -> dict:
     """Run (or resume) a campaign; returns the statistics written to summary.json.
 
     Each run index is recorded once, by this process: a run that Dask reschedules after losing its
@@ -280,6 +285,11 @@ def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int =
         raise ValueError(f"--seed-set must be one of {', '.join(SEED_SETS)}, got {seed_set!r}")
     if runs < 1:
         raise ValueError(f"--runs must be >= 1, got {runs}")
+    if token_file is not None:
+        if not server:
+            raise ValueError("--token-file is for a shared server: give --server HOST:BASEPORT with it")
+        if not scheduler:
+            read_token_file(token_file)  # the local workers read this file: refuse a bad one before any run
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     scene = load_scene(scene_path)
@@ -313,8 +323,8 @@ def run_campaign(scene_path: str, runs: int, out_dir: str | Path, workers: int =
         try:
             seeds = {i: run_seed(scene.seed, i, seed_set) for i in todo}
             futures = [client.submit(execute_run, scene_path, i, seeds[i], str(out), server,
-                                     identity["path"], identity["sha256"], key=f"landing-{seed_set}-{i}-{seeds[i]}",
-                                     pure=False) for i in todo]
+                                     identity["path"], identity["sha256"], token_file,
+                                     key=f"landing-{seed_set}-{i}-{seeds[i]}", pure=False) for i in todo]
             bar = None
             if progress:
                 from tqdm import tqdm
@@ -368,6 +378,8 @@ def main_campaign(argv: list[str]) -> int:
     g.add_argument("--workers", type=int, default=1, help="LocalCluster worker processes (default 1)")
     g.add_argument("--scheduler", help="address of an existing Dask scheduler, tcp://HOST:PORT")
     p.add_argument("--server", help="share one running sensor server HOST:BASEPORT (terrain then fixed)")
+    p.add_argument("--token-file", help="file holding the shared server's token (mode 0600), read by each worker "
+                                        "at this path")
     p.add_argument("--out", required=True, help="campaign directory (results.jsonl, summary.json, plots)")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
@@ -377,7 +389,7 @@ def main_campaign(argv: list[str]) -> int:
 
     _terminate_cleanly()
     stats = run_campaign(a.scene, a.runs, a.out, workers=a.workers, scheduler=a.scheduler, server=a.server,
-                         progress=not a.quiet, seed_set=a.seed_set)
+                         progress=not a.quiet, seed_set=a.seed_set, token_file=a.token_file)
     print(json.dumps({k: stats[k] for k in ("runs", "successes", "success_rate", "success_rate_ci95", "cep_m",
                                             "seed_set")}, default=_json_default))
     return 0

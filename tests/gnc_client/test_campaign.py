@@ -18,10 +18,21 @@ from sensor_server.daemon import start_in_thread
 SCENE = str(SCENES_DIR / "test_small.toml")
 
 
+TOKEN = "campaign-test-token"
+
+
+def token_file(directory: Path, token: str = TOKEN) -> str:
+    path = directory / "token"
+    path.write_text(token + "\n")
+    path.chmod(0o600)
+    return str(path)
+
+
 @pytest.fixture(scope="module")
 def shared_server():
+    """A shared daemon that wants a token, as one on a non-loopback address does."""
     base = free_port_block()
-    daemon = start_in_thread(build_backends(load_scene(SCENE)), base_port=base)
+    daemon = start_in_thread(build_backends(load_scene(SCENE)), base_port=base, token=TOKEN)
     try:
         yield f"127.0.0.1:{base}"
     finally:
@@ -95,6 +106,26 @@ def test_a_worker_whose_scene_differs_records_the_run_as_failed_without_flying(t
     assert not (tmp_path / "runs").exists()
 
 
+def test_a_shared_server_token_is_read_on_the_worker_and_a_wrong_one_fails_the_run(tmp_path, shared_server):
+    wrong = tmp_path / "wrong"
+    wrong.mkdir()
+    rec = execute_run(SCENE, 0, 1234, str(tmp_path), shared_server, token_file=token_file(wrong, "not-the-token"))
+    assert rec["success"] is False and rec["failure_reason"].startswith("crashed:")
+    assert "token" in rec["failure_reason"].lower(), rec["failure_reason"]
+
+
+def test_campaign_token_file_is_checked_before_any_run(tmp_path):
+    with pytest.raises(ValueError, match="--token-file is for a shared server"):
+        run_campaign(SCENE, runs=1, out_dir=tmp_path / "a", token_file=token_file(tmp_path), progress=False)
+    loose = tmp_path / "loose"
+    loose.write_text(TOKEN)
+    loose.chmod(0o644)
+    with pytest.raises(ValueError, match="lets group or others read"):
+        run_campaign(SCENE, runs=1, out_dir=tmp_path / "b", server="127.0.0.1:1", token_file=str(loose),
+                     progress=False)
+    assert not (tmp_path / "b" / "results.jsonl").exists()
+
+
 def test_torn_last_line_is_ignored_and_the_next_record_starts_clean(tmp_path):
     append_result(tmp_path, {"run": 0, "success": True})
     with open(tmp_path / "results.jsonl", "a") as f:
@@ -124,7 +155,8 @@ def test_statistics_against_hand_computed_values():
 @pytest.mark.slow
 def test_campaign_runs_on_dask_resumes_and_keeps_finished_runs(tmp_path, shared_server):
     out = tmp_path / "campaign"
-    stats = run_campaign(SCENE, runs=2, out_dir=out, workers=2, server=shared_server, progress=False)
+    stats = run_campaign(SCENE, runs=2, out_dir=out, workers=2, server=shared_server, progress=False,
+                         token_file=token_file(tmp_path))
     identity = scene_identity(load_scene(SCENE))
     records = read_results(out)
     assert sorted(r["run"] for r in records) == [0, 1]
@@ -144,7 +176,8 @@ def test_campaign_runs_on_dask_resumes_and_keeps_finished_runs(tmp_path, shared_
     lines = (out / "results.jsonl").read_text().splitlines()
     keep = [ln for ln in lines if json.loads(ln)["run"] == 0]
     (out / "results.jsonl").write_text(keep[0] + "\n" + '{"run": 1, "tor')
-    run_campaign(SCENE, runs=2, out_dir=out, workers=1, server=shared_server, progress=False)
+    run_campaign(SCENE, runs=2, out_dir=out, workers=1, server=shared_server, progress=False,
+                 token_file=token_file(tmp_path))
     again = read_results(out)
     assert sorted(r["run"] for r in again) == [0, 1]
     first = [r for r in again if r["run"] == 0]

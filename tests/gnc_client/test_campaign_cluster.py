@@ -63,7 +63,7 @@ def wait_for(predicate, timeout_s: float, what: str, poll_s: float = 0.5):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(420)  # about 2 minutes on an idle 2-core machine; room for a loaded one
 def test_campaign_on_a_dask_cluster_survives_a_killed_worker_and_records_each_run_once(tmp_path):
     from dask.distributed import Client
 
@@ -73,9 +73,14 @@ def test_campaign_on_a_dask_cluster_survives_a_killed_worker_and_records_each_ru
     client = None
     try:
         # One sensor daemon shared by every run (terrain fixed, each run's seed still disperses state and noise).
+        # With a token, as a daemon on a non-loopback address must have; each worker reads the file itself.
+        token = tmp_path / "token"
+        token.write_text("cluster-test-token\n")
+        token.chmod(0o600)
         base = free_port_block()
         server = procs.start([sys.executable, "-m", "tigerstripe.cli", "serve", str(SCENE), "--host", "127.0.0.1",
-                              "--base-port", str(base)], tmp_path / "serve.log", env, stdout=subprocess.PIPE)
+                              "--base-port", str(base), "--token-file", str(token)], tmp_path / "serve.log", env,
+                             stdout=subprocess.PIPE)
         ready = threading.Event()
 
         def pump(stream, sink: Path):  # the daemon's output to a file, noting its ready line
@@ -110,7 +115,8 @@ def test_campaign_on_a_dask_cluster_survives_a_killed_worker_and_records_each_ru
 
         out = tmp_path / "campaign"
         campaign = procs.start([sys.executable, "-m", "tigerstripe.cli", "campaign", str(SCENE), "--scheduler", address,
-                                "--server", f"127.0.0.1:{base}", "--runs", str(RUNS), "--out", str(out), "--quiet"],
+                                "--server", f"127.0.0.1:{base}", "--token-file", str(token), "--runs", str(RUNS),
+                                "--out", str(out), "--quiet"],
                                tmp_path / "campaign.log", env)
 
         def processing_on(name):
@@ -130,7 +136,7 @@ def test_campaign_on_a_dask_cluster_survives_a_killed_worker_and_records_each_ru
         os.killpg(workers["w1"].pid, signal.SIGKILL)
         workers["w1"].wait(timeout=30)
 
-        assert campaign.wait(timeout=240) == 0, (tmp_path / "campaign.log").read_text()[-3000:]
+        assert campaign.wait(timeout=330) == 0, (tmp_path / "campaign.log").read_text()[-3000:]
         records = [json.loads(ln) for ln in (out / "results.jsonl").read_text().splitlines() if ln.strip()]
         assert sorted(r["run"] for r in records) == list(range(RUNS)), [r["run"] for r in records]
         seed = load_scene(SCENE).seed

@@ -51,7 +51,8 @@ from .dynamics import mean_thrust_over_step_N
 from .dynamics import T_scene_sensor as truth_T_scene_sensor
 from .dynamics import sensor_motion as truth_sensor_motion
 from .embedded_server import EmbeddedServer, ServerAddress
-from .guidance import GfoldPlanner, GfoldProblem
+from .guidance import GfoldPlanner
+from .guidance.to_gate import problem_to_gate
 from .imu import Imu, ImuParams
 from .nav_block import NavigationBlock
 from .navigation.geometry import so3_log
@@ -314,25 +315,11 @@ class LandingSimulation:
         s = self.scene
         est = self.nav.estimate()
         gate = terminal_gate_point_m(st.target_m, self.controller_params)
-        rel = est.position_m - gate
-        if rel[2] <= 1.0:
+        problem = problem_to_gate(est.position_m, est.velocity_m_per_s, st.mass_estimate_kg, gate,
+                                  self.gravity_at(gate), self.vehicle, s.guidance, s.lander.pointing_max_deg,
+                                  self.gravity.rotation_rate_scene_rad_per_s)
+        if problem is None:
             return False
-        g = self.gravity_at(gate)
-        G = s.guidance
-        problem = GfoldProblem(
-            gravity_m_per_s2=tuple(g), wet_mass_kg=max(st.mass_estimate_kg, self.vehicle.dry_mass_kg + 1e-3),
-            dry_mass_kg=self.vehicle.dry_mass_kg,
-            alpha_s_per_m=1.0 / (self.vehicle.isp_s * 9.80665),
-            # Plan inside the engine's range on both ends: min-fuel plans ride the
-            # bounds (a coast, then a brake at full thrust just in time), and the
-            # feedback needs room on either side to correct.
-            thrust_min_N=self.vehicle.thrust_min_N * 1.1,
-            thrust_max_N=self.vehicle.thrust_max_N * G.plan_thrust_max_fraction,
-            position_m=tuple(rel), velocity_m_per_s=tuple(est.velocity_m_per_s), cant_deg=self.vehicle.cant_deg,
-            glide_slope_deg=G.glide_slope_deg if G.glide_slope_deg > 0 else None,
-            pointing_max_deg=min(s.lander.pointing_max_deg, 89.0), speed_max_m_per_s=G.speed_max_m_per_s,
-            planet_rate_rad_per_s=tuple(self.gravity.rotation_rate_scene_rad_per_s), intervals=G.intervals,
-            discretization=G.discretization)
         warm = None
         if math.isfinite(st.plan_tf_s):
             warm = max(st.plan_t0_s + st.plan_tf_s - st.t_s, 5.0)
@@ -340,7 +327,7 @@ class LandingSimulation:
         with _Timer(st, "guidance"):
             result = self.planner.solve(problem, warm=warm)
             if (result.status in ("optimal", "min_error") and warm is not None
-                    and plan_overran(result.tf_s, warm) and G.plan_thrust_max_fraction < 1.0):
+                    and plan_overran(result.tf_s, warm) and s.guidance.plan_thrust_max_fraction < 1.0):
                 # The lander is behind its plan and the short plans are infeasible inside the
                 # reserve; the tf search then finds only long, drifting solutions (coarse time
                 # steps). Spend the reserve: plan with the whole engine, keep the shorter plan.

@@ -16,24 +16,15 @@ ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "js_lander"
 
 
-def gate_200m_scene(tmp_path: Path) -> Path:
-    """test_small with the gate 200 m up and the handover known to 2 m and 0.05 m/s."""
-    text = (ROOT / "scenes" / "test_small.toml").read_text()
-    old = "[initial_state]\nposition_m = [-100.0, -150.0, 300.0]\nvelocity_m_per_s = [3.0, 5.0, -5.0]"
-    assert old in text, "test_small's [initial_state] changed: update this test's gate"
-    text = text.replace(old, "[initial_state]\nposition_m = [-40.0, -50.0, 200.0]\nvelocity_m_per_s = [1.0, 1.5, -3.0]\n"
-                             "navigation_position_sigma_m = 2.0\nnavigation_velocity_sigma_m_per_s = 0.05")
-    path = tmp_path / "test_small_gate_200m.toml"
-    path.write_text(text.replace('name = "test_small"', 'name = "test_small_gate_200m"'))
-    return path
+SCENE = ROOT / "scenes" / "test_small_gate_200m.toml"
 
 
 @pytest.mark.slow
-def test_the_javascript_flight_software_lands_through_the_vehicle_socket(tmp_path):
+def test_the_javascript_flight_software_lands_through_the_vehicle_socket():
     node = shutil.which("node")
     assert node is not None, "node is missing: `make setup` installs it (Debian nodejs)"
     assert (EXAMPLE / "node_modules" / "@msgpack" / "msgpack").is_dir(), "run `make js` (npm ci in examples/js_lander)"
-    plant = subprocess.Popen([sys.executable, "-m", "tigerstripe.cli", "plant", str(gate_200m_scene(tmp_path))],
+    plant = subprocess.Popen([sys.executable, "-m", "tigerstripe.cli", "plant", str(SCENE)],
                              stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT)
     try:
         line = plant.stdout.readline()

@@ -209,25 +209,24 @@ class WorkerPool:
             raise WorkerError(f"no worker lane {lane!r}")
         if self._alive[lane] == 0:
             raise WorkerError(f"every worker process of lane {lane!r} has exited")
-        slot = await self._idle[lane].get()
-        if slot is None:  # the last slot died while we waited
-            self._idle[lane].put_nowait(None)
-            raise WorkerError(f"every worker process of lane {lane!r} has exited")
+        while True:
+            slot = await self._idle[lane].get()
+            if slot is None:  # the last slot died while we waited
+                self._idle[lane].put_nowait(None)
+                raise WorkerError(f"every worker process of lane {lane!r} has exited")
+            if slot.alive:
+                break
         loop = asyncio.get_running_loop()
         try:
             out = await loop.run_in_executor(self._threads, slot.roundtrip, (msg, key))
         except (EOFError, OSError, BrokenPipeError) as exc:
-            slot.alive = False
-            self._alive[lane] -= 1
+            self._retire(slot.worker)
             self.log("worker_exit", lane, None, {"worker": slot.worker, "error": repr(exc),
                                                  "exitcode": self._procs[slot.worker].exitcode})
-            if self._alive[lane] == 0:
-                self._idle[lane].put_nowait(None)
             raise WorkerError(f"worker {slot.worker} exited while computing {msg.op} ({exc!r})") from None
         except BaseException:
             # Cancelled (server shutdown) mid-call: the pipe's state is unknown, retire the slot.
-            slot.alive = False
-            self._alive[lane] -= 1
+            self._retire_slot(slot)
             raise
         self._idle[lane].put_nowait(slot)
         kind = out[0]
@@ -236,6 +235,19 @@ class WorkerPool:
         if kind == "request_error":
             raise RequestError(out[1], out[2], out[3])
         raise WorkerError(out[1], out[2])
+
+    def _retire_slot(self, slot: _Slot) -> None:
+        if slot.alive:
+            slot.alive = False
+            self._alive[slot.lane] -= 1
+            if self._alive[slot.lane] == 0:
+                self._idle[slot.lane].put_nowait(None)  # wakes whoever waits for this lane
+
+    def _retire(self, worker: int) -> None:
+        """A worker process is gone: none of its lanes takes requests any more."""
+        for s in self._slots:
+            if s.worker == worker:
+                self._retire_slot(s)
 
     def close(self) -> None:
         for c in self._controls:

@@ -24,6 +24,12 @@ an earlier one (same id, t_s and pose) and must give
 bit-identical bytes; every reply's id, sensor and array sizes are checked. The
 server's RSS is sampled through the run and must stay within 5 % of its value
 at the end of the warm-up (the first 10 % of the frames).
+--throughput: the throughput of --tp-clients (default 1, 4 and 16) clients on one daemon
+started with --workers 1 and then 2 (on --tp-scene, default scenes/test_small.toml, camera
+--tp-camera-px square; each client is its own process with its own connection, capturing
+poses 300 m above the ground for --tp-seconds after a common start): frames per second for
+each (workers, clients), and the ratios to 1 client on 1 worker and of 2 workers to 1 for
+the same clients (target: 4 clients on 2 workers >= 1.6 x 1 worker).
 Medians are printed; this is a benchmark, not a test (exit status 1 only when
 an endurance check fails).
 """
@@ -90,9 +96,10 @@ def sized_scene_text(path: Path, camera_px: int, thermal_px: tuple[int, int] | N
 class Server:
     """The real daemon as a subprocess on ephemeral loopback ports."""
 
-    def __init__(self, scene_path: Path, timeout_s: float = 1800.0):
+    def __init__(self, scene_path: Path, timeout_s: float = 1800.0, extra_args: tuple[str, ...] = ()):
         t0 = time.perf_counter()
-        self.proc = subprocess.Popen([sys.executable, "-m", "sensor_server.daemon", str(scene_path), "--base-port", "0"],
+        self.proc = subprocess.Popen([sys.executable, "-m", "sensor_server.daemon", str(scene_path), "--base-port", "0",
+                                      *extra_args],
                                      cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         self._ready = threading.Event()
         self.line = ""
@@ -338,6 +345,75 @@ def endurance(args) -> bool:
         print(f"  server stopped with SIGTERM: exit status {rc}")
 
 
+# ---------------------------------------------------------------- throughput
+def _tp_client(args) -> int:
+    """One client process: captures until t_end, returns how many it got (and checks each)."""
+    host, port, sensor, k, t_start, t_end, side = args
+    rng = np.random.default_rng(1000 + k)
+    n = 0
+    with SensorClient.connect(host, port, f"bench-tp-{k}", timeout_s=600.0) as c:
+        while time.time() < t_start:
+            time.sleep(0.005)
+        i = 0
+        while time.time() < t_end:
+            i += 1
+            xy = rng.uniform(-200.0, 200.0, 2)
+            fr = c.capture(k * 1_000_000 + i, 0.1 * i, [xy[0], xy[1], 300.0],
+                           nadir_attitude(rng.uniform(-0.2, 0.2), rng.uniform(-3.1, 3.1)))
+            if sensor in ("camera", "thermal") and fr.image.shape[:2] != (side, side):
+                raise RuntimeError(f"client {k}: frame of shape {fr.image.shape}, expected {side} x {side}")
+            n += 1
+    return n
+
+
+def throughput(args) -> dict:
+    import multiprocessing as mp
+
+    text = sized_scene_text(Path(args.tp_scene), args.tp_camera_px, None, 64)
+    tmp = Path(tempfile.mkdtemp(prefix="ts_bench_tp_"))
+    scene_path = tmp / "tp_scene.toml"
+    scene_path.write_text(text, encoding="utf-8")
+    sensor = args.tp_sensor
+    ctx = mp.get_context("spawn")
+    rates: dict[tuple[int, int], float] = {}
+    print(f"\nthroughput: {sensor} on {args.tp_scene} (camera {args.tp_camera_px}^2), "
+          f"{args.tp_seconds:g} s per point, clients {args.tp_clients}; one process per client")
+    for workers in (1, 2):
+        server = Server(scene_path, extra_args=("--workers", str(workers)))
+        try:
+            host, port = server.addresses[sensor]
+            print(f"  workers {workers}: server ready in {server.start_s:.1f} s, RSS {server.rss_mib()[0]:.0f} MiB "
+                  "(main process)")
+            with ctx.Pool(max(args.tp_clients)) as pool:
+                # warm-up: every worker's GL context, shaders and first allocations
+                now = time.time()
+                pool.map(_tp_client, [(host, port, sensor, 900 + k, now, now + 2.0, args.tp_camera_px)
+                                      for k in range(2 * workers)])
+                for clients in args.tp_clients:
+                    load0 = os.getloadavg()[0]
+                    t_start = time.time() + 1.5  # every client connected before the clock starts
+                    t_end = t_start + args.tp_seconds
+                    counts = pool.map(_tp_client, [(host, port, sensor, k, t_start, t_end, args.tp_camera_px)
+                                                   for k in range(clients)])
+                    rates[(workers, clients)] = sum(counts) / args.tp_seconds
+                    print(f"    {clients:3d} clients: {rates[(workers, clients)]:7.2f} frames/s "
+                          f"({min(counts)}..{max(counts)} frames per client; load average {load0:.1f} before)")
+        finally:
+            server.stop()
+    base = rates[(1, args.tp_clients[0])]
+    print(f"\n{'clients':>7s} {'1 worker fps':>13s} {'2 workers fps':>14s} {'2w / 1w':>8s} "
+          f"{'1w / base':>10s} {'2w / base':>10s}   (base: {args.tp_clients[0]} client, 1 worker)")
+    for clients in args.tp_clients:
+        r1, r2 = rates[(1, clients)], rates[(2, clients)]
+        print(f"{clients:7d} {r1:13.2f} {r2:14.2f} {r2 / r1:8.2f} {r1 / base:10.2f} {r2 / base:10.2f}")
+    if 4 in args.tp_clients:
+        ratio = rates[(2, 4)] / rates[(1, 4)]
+        print(f"target: 4 clients on 2 workers >= 1.6 x the throughput of 1 worker: {ratio:.2f} "
+              f"({'met' if ratio >= 1.6 else 'NOT met'}); load average (1 min) now {os.getloadavg()[0]:.1f} "
+              f"on {os.cpu_count()} CPUs")
+    return rates
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scene", default=str(DEFAULT_SCENE))
@@ -347,11 +423,25 @@ def main(argv=None) -> int:
     ap.add_argument("--endurance-scene", default=str(ROOT / "scenes" / "test_small.toml"))
     ap.add_argument("--endurance-frames", type=int, default=10_000)
     ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument("--throughput", action="store_true", help="also measure throughput with 1 and 2 workers")
+    ap.add_argument("--throughput-only", action="store_true", help="run only the throughput measurement")
+    ap.add_argument("--tp-scene", default=str(ROOT / "scenes" / "test_small.toml"))
+    ap.add_argument("--tp-sensor", default="camera", choices=SENSORS)
+    ap.add_argument("--tp-camera-px", type=int, default=256)
+    ap.add_argument("--tp-seconds", type=float, default=8.0)
+    ap.add_argument("--tp-clients", type=int, nargs="+", default=[1, 4, 16])
     args = ap.parse_args(argv)
+    if args.throughput_only:
+        if args.tp_seconds <= 0 or min(args.tp_clients) < 1 or args.tp_camera_px < 8:
+            ap.error("--tp-seconds must be > 0, --tp-clients >= 1 and --tp-camera-px >= 8")
+        throughput(args)
+        return 0
     if args.frames < 1 or args.clients < 1 or args.endurance_frames < args.clients:
         ap.error("--frames and --clients must be >= 1 and --endurance-frames >= --clients")
     if not args.endurance_only:
         main_run(args)
+    if args.throughput:
+        throughput(args)
     if args.endurance or args.endurance_only:
         ok = endurance(args)
         print(f"endurance: {'PASS' if ok else 'FAIL'}")

@@ -188,15 +188,21 @@ class FrameDecoder:
         """Bytes received but not yet returned as a payload."""
         return len(self._buf)
 
-    def next_payload(self) -> bytes | None:
+    def next_payload(self) -> bytes | memoryview | None:
         if self.announced() is None:
             return None
         end = HEADER.size + self._need
         if len(self._buf) < end:
             return None
-        payload = bytes(self._buf[HEADER.size:end])
-        # Deleting from the front of a bytearray is amortised O(1) in CPython.
-        del self._buf[:end]
+        if len(self._buf) == end and end > 65536:
+            # The buffer holds just this frame: hand it over instead of copying it (a large frame
+            # is then never copied here, which would hold the interpreter lock for milliseconds).
+            payload = memoryview(self._buf)[HEADER.size:]
+            self._buf = bytearray()
+        else:
+            payload = bytes(memoryview(self._buf)[HEADER.size:end])
+            # Deleting from the front of a bytearray is amortised O(1) in CPython.
+            del self._buf[:end]
         self._need = None
         self.frames += 1
         return payload

@@ -21,7 +21,7 @@ flight, so replies on a connection come back in request order.
 A hello may carry a run seed; the noise of that connection's requests is then
 keyed by (scene seed, run seed, request id) (sensor_server.service.noise_key).
 
-Entry points:
+Entry points (the last three and start_in_thread live in serve_cli.py):
     serve(scene_path_or_backends, host, base_port, token, max_frame_bytes)  blocking, prints the ready line
     start_in_thread(backends, ...) -> DaemonThread                            embedded/tests, context manager
     main_serve(argv) / cmd_serve(args) / add_serve_arguments(parser)          the `tigerstripe serve` subcommand
@@ -30,9 +30,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import ipaddress
-import os
-import socket
 import sys
 import threading
 import time
@@ -43,11 +40,12 @@ from typing import Any, TextIO
 from protocol import errors as E
 from protocol.connection import NEED_DATA, Connection, ConnectionClosed, Role
 from protocol.errors import ProtocolError, RequestError
-from protocol.framing import DEFAULT_MAX_FRAME_BYTES, MAX_FRAME_LIMIT
+from protocol.framing import DEFAULT_MAX_FRAME_BYTES
 from protocol.messages import ErrorReply, Frame, Hello, HelloReply
 
 from .backends import ALL_SENSORS, check_backends
-from .limits import MIB, ByteBudget, JsonLog, PeerTable, ServerLimits
+from .limits import ByteBudget, JsonLog, PeerTable, ServerLimits
+from .listen import check_listen_args, fmt_addr, format_ready_line, is_loopback_host, resolve_host
 from .pool import WorkerError, WorkerPool, lanes_of
 from .service import SERVER_NAME, BackendOutputError, Service, estimate_reply_bytes, lane_of, noise_key, set_frame_index
 
@@ -87,56 +85,6 @@ _FD_RESERVE = 64
 
 class _Timeout(Exception):
     """A connection ran past one of its time limits; the message says which."""
-
-
-# ---------------------------------------------------------------- address checks
-def resolve_host(host: str) -> str:
-    """host name or literal -> the one IP address to bind (so every sensor gets the same one)."""
-    if not isinstance(host, str) or not host:
-        raise ValueError(f"host must be a non-empty address or name, got {host!r}")
-    try:
-        infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
-    except socket.gaierror as exc:
-        raise ValueError(f"host {host!r} does not resolve: {exc}") from None
-    return infos[0][4][0]
-
-
-def is_loopback_host(host: str) -> bool:
-    """True when host resolves to a loopback address only."""
-    try:
-        infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
-    except socket.gaierror:
-        return False
-    return bool(infos) and all(ipaddress.ip_address(i[4][0].split("%")[0]).is_loopback for i in infos)
-
-
-def check_listen_args(host: str, base_port: int, token: str | None, max_frame_bytes: int,
-                      send_timeout_s: float = DEFAULT_SEND_TIMEOUT_S) -> None:
-    """Raise ValueError for arguments the daemon must refuse (before any backend is built)."""
-    if token is not None and (not isinstance(token, str) or not token.strip()):
-        raise ValueError("token must be a non-empty string or None")
-    resolve_host(host)
-    if token is None and not is_loopback_host(host):
-        raise ValueError(f"host {host!r} is not a loopback address: binding it requires a token "
-                         "(serve(..., token=...) or --token-file); refusing to start")
-    if isinstance(base_port, bool) or not isinstance(base_port, int) or not (base_port == 0 or 1 <= base_port <= 65535 - 3):
-        raise ValueError(f"base_port must be 0 (ephemeral ports) or an int in [1, 65532], got {base_port!r}")
-    if isinstance(max_frame_bytes, bool) or not isinstance(max_frame_bytes, int) or not 64 <= max_frame_bytes <= MAX_FRAME_LIMIT:
-        raise ValueError(f"max_frame_bytes must be an int in [64, {MAX_FRAME_LIMIT}], got {max_frame_bytes!r}")
-    if isinstance(send_timeout_s, bool) or not isinstance(send_timeout_s, (int, float)) or not send_timeout_s > 0:
-        raise ValueError(f"send_timeout_s must be > 0, got {send_timeout_s!r}")
-
-
-def _fmt_addr(host: str, port: int) -> str:
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
-
-
-def format_ready_line(addresses: Mapping[str, tuple[str, int]]) -> str:
-    """`ready camera=HOST:PORT thermal=HOST:PORT lidar=HOST:PORT truth=HOST:PORT` (sensors in that order)."""
-    parts = [f"{s}={_fmt_addr(*addresses[s])}" for s in ALL_SENSORS if s in addresses]
-    return "ready " + " ".join(parts)
-
-
 
 
 # ---------------------------------------------------------------- the daemon
@@ -224,11 +172,11 @@ class Daemon:
                         lambda r, w, s=sensor: self._on_connect(s, r, w), host=self.host, port=port,
                         reuse_address=True, backlog=min(1024, 2 * self.limits.max_connections))
                 except OSError as exc:
-                    raise ValueError(f"cannot listen for {sensor} on {_fmt_addr(self.host, port)}: {exc.strerror or exc}") from None
+                    raise ValueError(f"cannot listen for {sensor} on {fmt_addr(self.host, port)}: {exc.strerror or exc}") from None
                 self._servers.append(server)
                 sockname = server.sockets[0].getsockname()
                 self.addresses[sensor] = (sockname[0], sockname[1])
-                self.log("listening", sensor, None, _fmt_addr(*self.addresses[sensor]))
+                self.log("listening", sensor, None, fmt_addr(*self.addresses[sensor]))
         except BaseException:
             await self.close()
             raise
@@ -311,7 +259,7 @@ class Daemon:
             task.add_done_callback(self._tasks.discard)
         peer_info = writer.get_extra_info("peername")
         host = str(peer_info[0]) if peer_info else "?"
-        peer = _fmt_addr(peer_info[0], peer_info[1]) if peer_info else "?"
+        peer = fmt_addr(peer_info[0], peer_info[1]) if peer_info else "?"
         try:
             refusal = self.peers.admit(sensor, host)
             if refusal is not None:
@@ -550,80 +498,15 @@ def _replace(limits: ServerLimits, **changes: Any) -> ServerLimits:
     return dataclasses.replace(limits, **changes)
 
 
-# ---------------------------------------------------------------- running it
-class DaemonThread:
-    """A Daemon on its own event-loop thread (tests, an embedded server). Use as a context manager."""
-
-    def __init__(self, backends: Mapping[str, Any] | None, **daemon_kwargs: Any):
-        self.daemon = Daemon(backends, **daemon_kwargs)  # validation errors surface here, in the caller
-        self.addresses: dict[str, tuple[str, int]] = {}
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._stop: asyncio.Event | None = None
-        self._started = threading.Event()
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="ts-daemon-io", daemon=True)
-
-    def _run(self) -> None:
-        async def main() -> None:
-            self._loop = asyncio.get_running_loop()
-            self._stop = asyncio.Event()
-            try:
-                self.addresses = await self.daemon.start()
-            except BaseException as exc:
-                self._error = exc
-                self._started.set()
-                return
-            self._started.set()
-            try:
-                await self._stop.wait()
-            finally:
-                await self.daemon.close()
-
-        asyncio.run(main())
-
-    def start(self, timeout_s: float = 30.0) -> "DaemonThread":
-        self._thread.start()
-        if not self._started.wait(timeout_s):
-            raise TimeoutError(f"daemon did not start within {timeout_s} s")
-        if self._error is not None:
-            raise self._error
-        return self
-
-    @property
-    def ports(self) -> dict[str, int]:
-        return {s: a[1] for s, a in self.addresses.items()}
-
-    def ready_line(self) -> str:
-        return format_ready_line(self.addresses)
-
-    def stop(self, timeout_s: float = 30.0) -> None:
-        if self._loop is not None and self._stop is not None and self._thread.is_alive():
-            self._loop.call_soon_threadsafe(self._stop.set)
-        self._thread.join(timeout_s)
-
-    def __enter__(self) -> "DaemonThread":
-        if not self._thread.is_alive() and not self._started.is_set():
-            self.start()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.stop()
-
-
-def start_in_thread(backends: Mapping[str, Any] | None, host: str = "127.0.0.1", base_port: int = 0,
-                    token: str | None = None, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, **kw: Any) -> DaemonThread:
-    """Start a daemon on a background thread (ephemeral ports by default); returns once all sockets listen."""
-    return DaemonThread(backends, host=host, base_port=base_port, token=token,
-                        max_frame_bytes=max_frame_bytes, **kw).start()
-
-
 # The `serve` command lives in serve_cli.py; its names are the daemon's public interface too.
 from .serve_cli import (  # noqa: E402
+    DaemonThread,
     add_serve_arguments,
     cmd_serve,
     main_serve,
     read_token_file,
     serve,
+    start_in_thread,
 )
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """`tigerstripe serve`: the daemon as a command (options, token file, start-up), and serve() behind it.
 
     serve(scene_path_or_backends, host, base_port, token, max_frame_bytes, limits=..., workers=...)
+    start_in_thread(backends, ...) -> DaemonThread   a daemon on its own event-loop thread (tests, embedding)
     add_serve_arguments(parser) / cmd_serve(args) / main_serve(argv)
     read_token_file(path)      the token, refused when group or others may read the file
 """
@@ -21,10 +22,77 @@ from typing import Any, TextIO
 
 from protocol.framing import DEFAULT_MAX_FRAME_BYTES, MAX_FRAME_LIMIT
 
-from .daemon import DEFAULT_BASE_PORT, Daemon, check_listen_args
+from .daemon import DEFAULT_BASE_PORT, Daemon
+from .listen import check_listen_args, format_ready_line
 from .limits import MIB, ServerLimits
 
-__all__ = ["serve", "add_serve_arguments", "cmd_serve", "main_serve", "read_token_file", "load_backends"]
+__all__ = ["DaemonThread", "start_in_thread", "serve", "add_serve_arguments", "cmd_serve", "main_serve", "read_token_file", "load_backends"]
+
+
+class DaemonThread:
+    """A Daemon on its own event-loop thread (tests, an embedded server). Use as a context manager."""
+
+    def __init__(self, backends: Mapping[str, Any] | None, **daemon_kwargs: Any):
+        self.daemon = Daemon(backends, **daemon_kwargs)  # validation errors surface here, in the caller
+        self.addresses: dict[str, tuple[str, int]] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._started = threading.Event()
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="ts-daemon-io", daemon=True)
+
+    def _run(self) -> None:
+        async def main() -> None:
+            self._loop = asyncio.get_running_loop()
+            self._stop = asyncio.Event()
+            try:
+                self.addresses = await self.daemon.start()
+            except BaseException as exc:
+                self._error = exc
+                self._started.set()
+                return
+            self._started.set()
+            try:
+                await self._stop.wait()
+            finally:
+                await self.daemon.close()
+
+        asyncio.run(main())
+
+    def start(self, timeout_s: float = 30.0) -> "DaemonThread":
+        self._thread.start()
+        if not self._started.wait(timeout_s):
+            raise TimeoutError(f"daemon did not start within {timeout_s} s")
+        if self._error is not None:
+            raise self._error
+        return self
+
+    @property
+    def ports(self) -> dict[str, int]:
+        return {s: a[1] for s, a in self.addresses.items()}
+
+    def ready_line(self) -> str:
+        return format_ready_line(self.addresses)
+
+    def stop(self, timeout_s: float = 30.0) -> None:
+        if self._loop is not None and self._stop is not None and self._thread.is_alive():
+            self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(timeout_s)
+
+    def __enter__(self) -> "DaemonThread":
+        if not self._thread.is_alive() and not self._started.is_set():
+            self.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+
+def start_in_thread(backends: Mapping[str, Any] | None, host: str = "127.0.0.1", base_port: int = 0,
+                    token: str | None = None, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, **kw: Any) -> DaemonThread:
+    """Start a daemon on a background thread (ephemeral ports by default); returns once all sockets listen."""
+    return DaemonThread(backends, host=host, base_port=base_port, token=token,
+                        max_frame_bytes=max_frame_bytes, **kw).start()
 
 
 def load_backends(scene_path: str | os.PathLike, seed: int | None = None) -> dict[str, Any]:

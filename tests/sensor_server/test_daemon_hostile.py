@@ -73,7 +73,7 @@ for line in sys.stdin:
         t = time.perf_counter()
         c.capture(10_000 + i, 0.5, [3.0, 4.0, 30.0], DOWN_WXYZ)
         ts.append(time.perf_counter() - t)
-    print(float(np.median(ts)), flush=True)
+    print(float(np.median(ts)), float(np.percentile(ts, 99)), float(np.max(ts)), flush=True)
 """
 
 
@@ -84,10 +84,15 @@ class Prober:
         self.proc = subprocess.Popen([sys.executable, "-c", PROBER, str(port)], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, text=True, cwd=ROOT)
 
-    def median_s(self, n: int) -> float:
+    def stats_s(self, n: int) -> tuple[float, float, float]:
+        """(median, 99th percentile, max) of n capture round trips, s."""
         self.proc.stdin.write(f"{n}\n")
         self.proc.stdin.flush()
-        return float(self.proc.stdout.readline())
+        med, p99, top = (float(x) for x in self.proc.stdout.readline().split())
+        return med, p99, top
+
+    def median_s(self, n: int) -> float:
+        return self.stats_s(n)[0]
 
     def close(self) -> None:
         self.proc.stdin.close()
@@ -162,7 +167,7 @@ def check_correct(srv: Served) -> None:
     assert f.image.tobytes() == want.tobytes()
 
 
-def run_attack(srv: Served, attack, samples: int = 200, settle_s: float = 0.0) -> dict:
+def run_attack(srv: Served, attack, samples: int = 200, settle_s: float = 0.0, check_median: bool = True) -> dict:
     """Baseline latency, then the attack (a callable that starts its threads and returns a stop
     function) with latency and memory measured while it runs, then the checks."""
     base = srv.prober.median_s(samples)
@@ -179,7 +184,7 @@ def run_attack(srv: Served, attack, samples: int = 200, settle_s: float = 0.0) -
     limit = 1.5 * srv.rss_base + REQUEST_BUDGET + REPLY_BUDGET
     assert max(rss_during, rss_after) < limit, (rss_during, rss_after, srv.rss_base)
     # 2x the baseline median; 1 ms of slack for the scheduler of a shared 2-core machine
-    assert during <= 2.0 * base + 0.001, (during, base)
+    assert during <= 2.0 * base + 0.001 or not check_median, (during, base)
     time.sleep(settle_s)
     check_correct(srv)
     time.sleep(0.2)
@@ -426,6 +431,55 @@ def test_huge_decodes_are_off_the_io_loop_and_bounded(srv):
     # each heights request is answered, or refused for now when the reply budget is spent
     assert len(outcome) == 8 and outcome.count(E.DECODE_ERROR) == 1 and outcome.count(E.BAD_FIELD) == 1, outcome
     assert outcome.count("heights") >= 3 and outcome.count("heights") + outcome.count(E.BUSY) == 6, outcome
+
+
+def test_a_large_frame_does_not_stall_another_socket(srv):
+    """Decoding and validating a 7 MiB frame happens off the IO loop: the well-behaved client's
+    slowest replies stay within ~50 ms while two clients send such frames back to back (both fit
+    the 16 MiB request budget)."""
+    sent = []
+
+    def attack(s):
+        def big(stop):
+            sk = authed(s.ports["camera"])
+            data = frame({"op": "capture", "id": 1, "t_s": 0.0, "position_m": [0.0, 0.0, 30.0],
+                          "attitude_wxyz": list(DOWN_WXYZ), "junk": bytes(7 * MIB)})
+            i = 0
+            while not stop.is_set():
+                sk.sendall(data)
+                reply = read_error(sk, 10.0)
+                if reply is None or reply["op"] != "frame":
+                    sent.append(reply)
+                    break
+                i += 1
+            sent.append(i)
+            sk.close()
+
+        threads, stop = in_threads([big, big])
+        time.sleep(0.2)
+
+        def finish():
+            stop.set()
+            for t in threads:
+                t.join(20)
+            return {}
+
+        return finish
+
+    stats = {}
+
+    def attack_and_tail(s):
+        finish = attack(s)
+        stats["during"] = s.prober.stats_s(1500)
+        return finish
+
+    # A flood of large frames is a bandwidth attack: on two cores it raises the median (the
+    # bytes must be read and decoded), so what is checked here is that no reply stalls.
+    run_attack(srv, attack_and_tail, check_median=False)
+    med, p99, top = stats["during"]
+    print({"median_ms": 1e3 * med, "p99_ms": 1e3 * p99, "max_ms": 1e3 * top, "big_frames": sum(sent)})
+    assert all(isinstance(n, int) for n in sent) and sum(sent) >= 10, sent
+    assert p99 < 0.050, stats
 
 
 def test_pre_auth_spam_is_closed_after_one_error(srv):

@@ -498,16 +498,21 @@ def _replace(limits: ServerLimits, **changes: Any) -> ServerLimits:
     return dataclasses.replace(limits, **changes)
 
 
-# The `serve` command lives in serve_cli.py; its names are the daemon's public interface too.
-from .serve_cli import (  # noqa: E402
-    DaemonThread,
-    add_serve_arguments,
-    cmd_serve,
-    main_serve,
-    read_token_file,
-    serve,
-    start_in_thread,
-)
+# The `serve` command and start_in_thread live in serve_cli.py (which imports this module);
+# their names are the daemon's public interface too, resolved on first use.
+_FROM_SERVE_CLI = frozenset({"DaemonThread", "start_in_thread", "serve", "add_serve_arguments", "cmd_serve",
+                             "main_serve", "read_token_file"})
+
+
+def __getattr__(name: str) -> Any:
+    if name in _FROM_SERVE_CLI:
+        from . import serve_cli
+
+        return getattr(serve_cli, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 if __name__ == "__main__":
-    sys.exit(main_serve())
+    from sensor_server.serve_cli import main_serve as _main
+
+    sys.exit(_main())

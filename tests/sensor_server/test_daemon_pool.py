@@ -133,3 +133,42 @@ def test_a_worker_that_dies_is_reported_and_the_other_keeps_serving():
             assert c.prior_map(2, [0.0, 0.0], 32.0, 4.0, 0.0, 45.0).dem_m.shape == (8, 8)
         for i in range(4):  # every lane of the dead worker is retired, not just the one that saw it die
             assert _capture_all(d.ports["thermal"], [i])[0].image.shape == (16, 20)
+
+
+def test_serve_with_two_workers_on_a_real_scene():
+    """`python -m sensor_server.daemon SCENE --workers 2`: each worker builds the scene's backends
+    (terrain, GL renderers, Lidar); the same request gives the same bytes from either worker."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from gnc_client.client import parse_ready_line
+
+    root = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "-m", "sensor_server.daemon", "scenes/test_small.toml", "--base-port",
+                             "0", "--workers", "2"], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+    try:
+        addrs = parse_ready_line(proc.stdout.readline())
+        host, port = addrs["camera"]
+        pose = (0.5, [10.0, -20.0, 300.0], [0.0, 1.0, 0.0, 0.0])
+        out = []
+
+        def grab():
+            with SensorClient.connect(host, port, "two-workers", timeout_s=120.0) as c:
+                out.append([c.capture(5, *pose).image.tobytes() for _ in range(3)])
+
+        threads = [threading.Thread(target=grab) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(180)
+        assert len(out) == 2 and len({b for frames in out for b in frames}) == 1
+        with SensorClient.connect(host, port, "two-workers", timeout_s=120.0) as c:
+            assert c.prior_map(1, [0.0, 0.0], 128.0, 4.0, 45.0, 30.0).dem_m.shape == (32, 32)
+        proc.terminate()
+        assert proc.wait(30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

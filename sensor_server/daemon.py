@@ -44,7 +44,7 @@ from protocol.framing import DEFAULT_MAX_FRAME_BYTES
 from protocol.messages import ErrorReply, Frame, Hello, HelloReply
 
 from .backends import ALL_SENSORS, check_backends
-from .limits import ByteBudget, JsonLog, PeerTable, ServerLimits
+from .limits import ByteBudget, JsonLog, PeerTable, ServerLimits, trim_heap
 from .listen import check_listen_args, fmt_addr, format_ready_line, is_loopback_host, resolve_host
 from .pool import WorkerError, WorkerPool, lanes_of
 from .service import SERVER_NAME, BackendOutputError, Service, estimate_reply_bytes, lane_of, noise_key, set_frame_index
@@ -77,6 +77,10 @@ _OFFLOAD_DECODE_BYTES = 256 * 1024
 #: After a fatal error the server half-closes and reads what the peer still sends for this long,
 #: so that its error message is not lost to a TCP reset.
 _LINGER_S = 2.0
+#: A request or reply this large makes the daemon hand its freed heap pages back soon after.
+_TRIM_AFTER_BYTES = 4 * 1024 * 1024
+#: At most one heap trim per this many seconds.
+_TRIM_PERIOD_S = 1.0
 #: Refused connections answered at once at most; past that a refused connection is just closed.
 _MAX_REFUSING = 64
 #: File descriptors kept for everything but client connections (logs, pipes, the scene's files).
@@ -145,6 +149,8 @@ class Daemon:
         self._servers: list[asyncio.base_events.Server] = []
         self._tasks: set[asyncio.Task] = set()
         self._refusing = 0  # refused connections still being answered
+        self._trim_due = False  # a large request or reply was freed since the last heap trim
+        self._trimmer: asyncio.Task | None = None
         self._closed = False
 
     # -- lifecycle
@@ -164,6 +170,7 @@ class Daemon:
                 for s in sensors:
                     self.hello_replies[s] = await loop.run_in_executor(self._lanes[s], self._services[s].build_hello)
             self._fit_file_limit(len(sensors))
+            self._trimmer = asyncio.create_task(self._trim_loop())
             for sensor in sensors:
                 self._frame_counters[sensor] = 0
                 port = 0 if self.base_port == 0 else self.base_port + PORT_OFFSETS[sensor]
@@ -204,6 +211,15 @@ class Daemon:
                                    max_pending_hello=min(per_socket, self.limits.max_pending_hello))
             self.peers.limits = self.limits
 
+    async def _trim_loop(self) -> None:
+        """Give freed heap pages back after large requests, so that a burst leaves no lasting RSS."""
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(_TRIM_PERIOD_S)
+            if self._trim_due:
+                self._trim_due = False
+                await loop.run_in_executor(self._decoder, trim_heap)
+
     def _loop_exception(self, loop: asyncio.AbstractEventLoop, context: dict) -> None:
         # asyncio reports accept() failures (EMFILE, ENFILE, ENOBUFS) here and retries after a pause;
         # a rate-limited line each, never a traceback per attempt.
@@ -217,6 +233,8 @@ class Daemon:
         if self._closed:
             return
         self._closed = True
+        if self._trimmer is not None:
+            self._trimmer.cancel()
         for server in self._servers:
             server.close()
         for task in list(self._tasks):
@@ -359,6 +377,7 @@ class Daemon:
                     if conn.frames_received != before:  # a frame was cut from the stream
                         if held:
                             self.request_budget.release(held)
+                            self._trim_due = self._trim_due or held >= _TRIM_AFTER_BYTES
                             held = 0
                         frame_started = time.monotonic() if conn.buffered_bytes else None
                     if ev is None:
@@ -380,6 +399,7 @@ class Daemon:
                         await self._write(writer, out[0])
                     finally:
                         self.reply_budget.release(out[1])
+                        self._trim_due = self._trim_due or out[1] >= _TRIM_AFTER_BYTES
                     del out
                     last_active = time.monotonic()
                 # -- wait for more bytes, as long as the connection's limits allow
@@ -427,6 +447,7 @@ class Daemon:
         finally:
             if held:
                 self.request_budget.release(held)
+                self._trim_due = True
             log("disconnect", sensor, peer, {"reason": reason, "requests": served, "buffered_bytes": conn.buffered_bytes})
             if abort:
                 writer.transport.abort()

@@ -22,7 +22,7 @@ from typing import Any, TextIO
 
 from protocol.errors import OVERLOADED, UNAUTHORIZED
 
-__all__ = ["ServerLimits", "ByteBudget", "PeerTable", "JsonLog", "MIB"]
+__all__ = ["ServerLimits", "ByteBudget", "PeerTable", "JsonLog", "MIB", "tune_allocator", "trim_heap"]
 
 MIB = 1024 * 1024
 
@@ -229,3 +229,36 @@ class JsonLog:
                 self._stream.flush()
             except (OSError, ValueError):
                 pass  # a closed log stream must not take the daemon down
+
+
+# ---------------------------------------------------------------- memory given back
+def _libc():
+    try:
+        import ctypes
+
+        lib = ctypes.CDLL(None)
+        lib.mallopt, lib.malloc_trim  # glibc only
+        return lib
+    except (OSError, AttributeError):
+        return None
+
+
+_LIBC = _libc()
+
+
+def tune_allocator() -> None:
+    """Make glibc map allocations over 4 MiB on their own, unmapped again when freed (the daemon process).
+
+    By default glibc raises that threshold after a large block is freed and serves the next ones
+    from its heap, which it seldom gives back: a burst of large requests would leave the
+    daemon's resident memory at its peak. (A lower threshold costs page faults on every frame.)
+    """
+    if _LIBC is not None:
+        _LIBC.mallopt(-3, 4 * MIB)   # M_MMAP_THRESHOLD (a fixed value turns off the dynamic rise)
+        _LIBC.mallopt(-1, 16 * MIB)  # M_TRIM_THRESHOLD: give back heap tops over 16 MiB
+
+
+def trim_heap() -> None:
+    """Return the heap's free pages to the system (glibc malloc_trim; a no-op elsewhere)."""
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)

@@ -79,10 +79,14 @@ def _lane_loop(pipe, svc: Service) -> None:
         del out, msg
 
 
-def _worker_main(factory: Callable[[], dict[str, Any]], pipes: dict[str, Any], control, parent_pid: int) -> None:
+def _worker_main(factory: Callable[[], dict[str, Any]], pipes: dict[str, Any], control, parent_pid: int,
+                 workers: int) -> None:
     # stdout belongs to the daemon's ready line: anything a backend prints goes to stderr.
     os.dup2(2, 1)
     sys.stdout = sys.stderr
+    # The software rasteriser (Mesa llvmpipe) starts a thread per core in every GL context; with
+    # N workers each gets its share of the cores instead, unless the environment sets it.
+    os.environ.setdefault("LP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // workers)))
     try:
         backends = factory()
         services = {s: Service(s, b) for s, b in backends.items()}
@@ -164,7 +168,7 @@ class WorkerPool:
                 a, b = ctx.Pipe(duplex=True)
                 ours[lane], theirs[lane] = a, b
             c_ours, c_theirs = ctx.Pipe(duplex=True)
-            p = ctx.Process(target=_worker_main, args=(self.factory, theirs, c_theirs, os.getpid()),
+            p = ctx.Process(target=_worker_main, args=(self.factory, theirs, c_theirs, os.getpid(), self.workers),
                             name=f"ts-worker-{w}", daemon=True)
             p.start()
             for b in theirs.values():

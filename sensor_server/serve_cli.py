@@ -24,7 +24,7 @@ from protocol.framing import DEFAULT_MAX_FRAME_BYTES, MAX_FRAME_LIMIT
 
 from .daemon import DEFAULT_BASE_PORT, Daemon
 from .listen import check_listen_args, format_ready_line
-from .limits import MIB, ServerLimits
+from .limits import MIB, ServerLimits, tune_allocator
 
 __all__ = ["DaemonThread", "start_in_thread", "serve", "add_serve_arguments", "cmd_serve", "main_serve", "read_token_file", "load_backends"]
 
@@ -123,7 +123,7 @@ def serve(scene_path_or_backends: str | os.PathLike | Mapping[str, Any], host: s
     ready_stream = sys.stdout if ready_stream is None else ready_stream
     log_stream = sys.stderr if log_stream is None else log_stream
     limits = ServerLimits() if limits is None else limits
-    _return_large_buffers_to_the_os()
+    tune_allocator()
     check_listen_args(host, base_port, token, max_frame_bytes,
                       limits.send_timeout_s if send_timeout_s is None else send_timeout_s)
     kw: dict[str, Any] = dict(host=host, base_port=base_port, token=token, max_frame_bytes=max_frame_bytes,
@@ -143,23 +143,6 @@ def serve(scene_path_or_backends: str | os.PathLike | Mapping[str, Any], host: s
         await daemon.run_forever(stop, ready_stream)
 
     asyncio.run(main())
-
-
-def _return_large_buffers_to_the_os() -> None:
-    """Make glibc map every allocation over 256 KiB on its own (and unmap it when freed).
-
-    By default glibc raises that threshold after a large block is freed and serves the next
-    ones from its heap, which it seldom gives back: a burst of large requests would then
-    leave the daemon's resident memory at its peak for good.
-    """
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None)
-        libc.mallopt(-3, 256 * 1024)  # M_MMAP_THRESHOLD (a fixed value turns off the dynamic rise)
-        libc.mallopt(-1, 1024 * 1024)  # M_TRIM_THRESHOLD: return heap tops over 1 MiB
-    except (OSError, AttributeError):
-        pass  # not glibc: the allocator's own policy applies
 
 
 def add_serve_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:

@@ -563,3 +563,40 @@ def test_an_over_limit_frame_reads_frame_too_large_not_a_reset(srv):
     assert r is not None and r["code"] == E.FRAME_TOO_LARGE and str(MAX_FRAME) in r["message"], r
     assert read_error(sk, 5.0) is None  # then an orderly close
     sk.close()
+
+
+def test_a_low_descriptor_limit_shrinks_the_caps_instead_of_running_out():
+    """With 96 descriptors the four sockets cannot hold 256 connections each: the daemon lowers
+    max_connections to fit (logged once), refuses the rest of a flood with `overloaded`, and
+    never reaches EMFILE (no accept tracebacks)."""
+    child = f"""
+import resource, sys
+resource.setrlimit(resource.RLIMIT_NOFILE, (96, 96))
+sys.path.insert(0, {str(HERE)!r})
+from test_daemon_fakes import make_backends
+from sensor_server.daemon import serve
+serve(make_backends(seed=4), base_port=0)
+"""
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+    try:
+        ports = {s: p for s, (_, p) in parse_ready_line(proc.stdout.readline().decode()).items()}
+        socks, codes = [], []
+        for _ in range(40):
+            sk = connect(ports["camera"])
+            sk.sendall(frame({"op": "hello", "protocol": 1, "client": "flood"}))
+            socks.append(sk)
+        for sk in socks:
+            r = read_error(sk, 5.0)
+            codes.append(r["op"] if r["op"] != "error" else r["code"])
+        for sk in socks:
+            sk.close()
+        # (96 - 64 reserved) // 4 sockets = 8 connections per socket
+        assert codes.count("hello") == 8 and codes.count(E.OVERLOADED) == 32, codes
+        with SensorClient.connect("127.0.0.1", ports["thermal"], "after-flood") as c:
+            assert c.capture(1, 0.0, [0.0, 0.0, 20.0], DOWN_WXYZ).image.shape == (16, 20)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    err = proc.stderr.read().decode()
+    assert "Traceback" not in err and err.count('"event": "limits"') == 1, err[-2000:]
+    assert "max_connections is now 8" in err

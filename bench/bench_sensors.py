@@ -30,6 +30,9 @@ started with --workers 1 and then 2 (on --tp-scene, default scenes/test_small.to
 poses 300 m above the ground for --tp-seconds after a common start): frames per second for
 each (workers, clients), and the ratios to 1 client on 1 worker and of 2 workers to 1 for
 the same clients (target: 4 clients on 2 workers >= 1.6 x 1 worker).
+--stall: on a --tp-scene daemon, a thermal client's capture latency (median and max of
+each phase) alone and while another client sends --stall-mib MiB frames (a capture with a
+large unknown bin field, decoded and validated and answered) back to back on the camera socket.
 Medians are printed; this is a benchmark, not a test (exit status 1 only when
 an endurance check fails).
 """
@@ -414,6 +417,62 @@ def throughput(args) -> dict:
     return rates
 
 
+def _stall_sender(args) -> int:
+    """Send n frames of mib MiB on the camera socket, one after the other; returns how many were answered."""
+    host, port, mib, n = args
+    import socket as _socket
+    import struct as _struct
+
+    import msgpack as _msgpack
+
+    payload = _msgpack.packb({"op": "capture", "id": 1, "t_s": 0.0, "position_m": [0.0, 0.0, 300.0],
+                              "attitude_wxyz": [0.0, 1.0, 0.0, 0.0], "junk": bytes(mib * 2**20)}, use_bin_type=True)
+    data = _struct.pack(">I", len(payload)) + payload
+    done = 0
+    with SensorClient.connect(host, port, "bench-stall", timeout_s=600.0) as c:
+        sock: _socket.socket = c._sock
+        for _ in range(n):
+            sock.sendall(data)
+            if c.receive().op == "frame":
+                done += 1
+    return done
+
+
+def stall(args) -> None:
+    import multiprocessing as mp
+
+    server = Server(Path(args.tp_scene))
+    try:
+        host, port = server.addresses["thermal"]
+        with SensorClient.connect(host, port, "bench-stall-probe", timeout_s=600.0) as probe:
+            def lat(n):
+                ts = []
+                for i in range(n):
+                    t = time.perf_counter()
+                    probe.capture(i + 1, 0.1 * i, [0.0, 0.0, 300.0], [0.0, 1.0, 0.0, 0.0])
+                    ts.append(time.perf_counter() - t)
+                return ts
+            lat(10)
+            alone = lat(200)
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(1) as pool:
+                res = pool.map_async(_stall_sender, [(server.addresses["camera"][0], server.addresses["camera"][1],
+                                                      args.stall_mib, args.stall_frames)])
+                during = []
+                while not res.ready():
+                    during += lat(20)
+                sent = res.get()[0]
+            print(f"\nstall: {args.stall_frames} frames of {args.stall_mib} MiB on the camera socket ({sent} answered); "
+                  f"thermal capture latency, ms (load average {os.getloadavg()[0]:.1f})")
+            for name, ts in (("alone", alone), ("during", during)):
+                print(f"  {name:7s} {len(ts):5d} captures: median {1e3 * med(ts):7.2f}  p99 "
+                      f"{1e3 * float(np.percentile(ts, 99)):7.2f}  max {1e3 * max(ts):7.2f}")
+            rss, hwm = server.rss_mib()
+            print(f"  server VmRSS {rss:.0f} MiB, VmHWM {hwm:.0f} MiB")
+    finally:
+        server.stop()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scene", default=str(DEFAULT_SCENE))
@@ -430,7 +489,15 @@ def main(argv=None) -> int:
     ap.add_argument("--tp-camera-px", type=int, default=256)
     ap.add_argument("--tp-seconds", type=float, default=8.0)
     ap.add_argument("--tp-clients", type=int, nargs="+", default=[1, 4, 16])
+    ap.add_argument("--stall", action="store_true", help="only measure how large frames delay another socket")
+    ap.add_argument("--stall-mib", type=int, default=60)
+    ap.add_argument("--stall-frames", type=int, default=8)
     args = ap.parse_args(argv)
+    if args.stall:
+        if not 1 <= args.stall_mib <= 63 or args.stall_frames < 1:
+            ap.error("--stall-mib must be in [1, 63] (under the 64 MiB frame limit) and --stall-frames >= 1")
+        stall(args)
+        return 0
     if args.throughput_only:
         if args.tp_seconds <= 0 or min(args.tp_clients) < 1 or args.tp_camera_px < 8:
             ap.error("--tp-seconds must be > 0, --tp-clients >= 1 and --tp-camera-px >= 8")

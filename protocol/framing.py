@@ -152,7 +152,13 @@ class FrameDecoder:
     returns a complete payload or None. A header announcing more than
     max_frame_bytes raises ProtocolError(frame_too_large) at once, without
     waiting for the body.
+
+    A frame over LARGE_FRAME_BYTES is received into a buffer of its announced
+    size, so its bytes are copied once as they arrive (a growing buffer would be
+    copied again at every reallocation) and handed over without a further copy.
     """
+
+    LARGE_FRAME_BYTES = 1024 * 1024
 
     def __init__(self, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES):
         if isinstance(max_frame_bytes, bool) or not isinstance(max_frame_bytes, int) or not 1 <= max_frame_bytes <= MAX_FRAME_LIMIT:
@@ -162,6 +168,8 @@ class FrameDecoder:
         self.limit_note = ""
         self._buf = bytearray()
         self._need: int | None = None  # payload length of the frame being read
+        self._big: bytearray | None = None  # the payload of a large frame, filled up to _fill
+        self._fill = 0
         self.frames = 0  # payloads returned so far
 
     def announced(self) -> int | None:
@@ -178,28 +186,46 @@ class FrameDecoder:
                 raise ProtocolError(FRAME_TOO_LARGE, f"frame announces {n} bytes, over the limit of "
                                     f"{self.max_frame_bytes} bytes{note}")
             self._need = n
+            if n > self.LARGE_FRAME_BYTES:
+                self._big = bytearray(n)
+                rest = self._buf[HEADER.size:]
+                self._buf = bytearray()
+                self._fill = 0
+                self._feed_big(rest)
         return self._need
 
+    def _feed_big(self, data) -> None:
+        take = min(len(data), self._need - self._fill)
+        if take:
+            self._big[self._fill:self._fill + take] = memoryview(data)[:take]
+            self._fill += take
+        if take < len(data):
+            self._buf += memoryview(data)[take:]  # the start of the next frame
+
     def feed(self, data: bytes) -> None:
-        self._buf += data
+        if self._big is not None:
+            self._feed_big(data)
+        else:
+            self._buf += data
 
     @property
     def buffered(self) -> int:
         """Bytes received but not yet returned as a payload."""
+        if self._big is not None:
+            return HEADER.size + self._fill + len(self._buf)
         return len(self._buf)
 
-    def next_payload(self) -> bytes | memoryview | None:
+    def next_payload(self) -> bytes | bytearray | None:
         if self.announced() is None:
             return None
-        end = HEADER.size + self._need
-        if len(self._buf) < end:
-            return None
-        if len(self._buf) == end and end > 65536:
-            # The buffer holds just this frame: hand it over instead of copying it (a large frame
-            # is then never copied here, which would hold the interpreter lock for milliseconds).
-            payload = memoryview(self._buf)[HEADER.size:]
-            self._buf = bytearray()
+        if self._big is not None:
+            if self._fill < self._need:
+                return None
+            payload, self._big, self._fill = self._big, None, 0
         else:
+            end = HEADER.size + self._need
+            if len(self._buf) < end:
+                return None
             payload = bytes(memoryview(self._buf)[HEADER.size:end])
             # Deleting from the front of a bytearray is amortised O(1) in CPython.
             del self._buf[:end]
@@ -211,4 +237,6 @@ class FrameDecoder:
         """Human-readable account of a partly received frame (for EOF errors)."""
         if self._need is None:
             return f"{len(self._buf)} of 4 header bytes"
+        if self._big is not None:
+            return f"{self._fill} of {self._need} payload bytes"
         return f"{len(self._buf) - HEADER.size} of {self._need} payload bytes"

@@ -105,3 +105,21 @@ def test_request_arrays_and_maps_are_bounded_when_asked():
         decode_payload(long, MAX_REQUEST_CONTAINER_LEN)
     assert e.value.code == "decode_error"
     assert decode_payload(msgpack.packb({"a": [0] * 10}), MAX_REQUEST_CONTAINER_LEN) == {"a": [0] * 10}
+
+
+@pytest.mark.parametrize("step", [997, 65536, 3 * 1024 * 1024])
+def test_a_large_frame_is_cut_the_same_in_any_chunking(step):
+    from protocol.framing import HEADER
+
+    big = bytes(range(256)) * (5 * 4096 + 3)  # ~5 MiB, over LARGE_FRAME_BYTES
+    small = b"\x81\xa1a\x01"
+    stream = HEADER.pack(len(big)) + big + HEADER.pack(len(small)) + small + HEADER.pack(len(big)) + big
+    d = FrameDecoder(8 * 1024 * 1024)
+    got = []
+    for i in range(0, len(stream), step):
+        d.feed(stream[i:i + step])
+        while (p := d.next_payload()) is not None:
+            got.append(bytes(p))
+        if 0 < d.buffered < 4 + len(big) and d.announced() == len(big):
+            assert "payload bytes" in d.describe_partial()
+    assert got == [big, small, big] and d.buffered == 0 and d.frames == 3

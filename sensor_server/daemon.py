@@ -366,7 +366,9 @@ class Daemon:
                                                         f"({self.request_budget.total} bytes) cannot hold a frame of "
                                                         f"{n} bytes now ({self.request_budget.used} in use); retry later")
                                 held, held_frame = n, before
-                        if conn.buffered_bytes >= _OFFLOAD_DECODE_BYTES:
+                        n = conn.announced_frame_bytes()
+                        if n is not None and n >= _OFFLOAD_DECODE_BYTES and conn.buffered_bytes >= 4 + n:
+                            # a whole large frame: cut, decode and validate it on a helper thread
                             ev = await loop.run_in_executor(self._decoder, conn.next_event)
                         else:
                             ev = conn.next_event()

@@ -2,10 +2,15 @@
 
 Contract (what the daemon relies on; the terrain, render and Lidar code implement it)
 ----------------------------------------------------------------------------------
-A backend serves one socket. The daemon calls every method of one backend from
-one and the same worker thread (one thread per sensor, for the whole life of the
-daemon), so an OpenGL context created lazily in the first call stays valid and
+A backend serves one socket. The daemon calls model() and capture() (heights(),
+scene_metadata(), hazard_patch() on the truth socket) of one backend from one and
+the same worker thread (one thread per sensor, for the whole life of the daemon,
+or of a worker process with `serve --workers N`, each building its own
+backends), so an OpenGL context created lazily in the first call stays valid and
 backends need no locks of their own. Different sensors run in parallel threads.
+prior_map() runs on a thread of its own (so that a slow map never delays
+captures), possibly while capture() runs: it must not touch the GL context or
+state capture() changes.
 
 SensorBackend (camera, thermal, lidar):
     sensor: str                 "camera" | "thermal" | "lidar"

@@ -25,11 +25,12 @@ bit-identical bytes; every reply's id, sensor and array sizes are checked. The
 server's RSS is sampled through the run and must stay within 5 % of its value
 at the end of the warm-up (the first 10 % of the frames).
 --throughput: the throughput of --tp-clients (default 1, 4 and 16) clients on one daemon
-started with --workers 1 and then 2 (on --tp-scene, default scenes/test_small.toml, camera
---tp-camera-px square; each client is its own process with its own connection, capturing
-poses 300 m above the ground for --tp-seconds after a common start): frames per second for
-each (workers, clients), and the ratios to 1 client on 1 worker and of 2 workers to 1 for
-the same clients (target: 4 clients on 2 workers >= 1.6 x 1 worker).
+with --workers 1 and on one with --workers 2, both running (on --tp-scene, default
+scenes/test_small.toml, camera --tp-camera-px square; each client is its own process with
+its own connection, capturing poses 300 m above the ground for --tp-seconds after a common
+start); the two are measured in turn, --tp-rounds times per client count, so that the shared
+machine's load hits both alike: frames per second for each (workers, clients), the ratios to
+1 client on 1 worker and of 2 workers to 1 (target: 4 clients on 2 workers >= 1.6 x 1 worker).
 --stall: on a --tp-scene daemon, a thermal client's capture latency (median and max of
 each phase) alone and while another client sends --stall-mib MiB frames (a capture with a
 large unknown bin field, decoded and validated and answered) back to back on the camera socket.
@@ -369,7 +370,26 @@ def _tp_client(args) -> int:
     return n
 
 
+def _tree_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) of a process and its children (the pool's workers)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / tick
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except (OSError, IndexError, ValueError):
+            continue
+    return total
+
+
 def throughput(args) -> dict:
+    """Both daemons (1 and 2 workers) run side by side; for each client count the two are measured
+    in turn, --tp-rounds times, so that a change in the shared machine's load hits both alike;
+    the medians of the rounds are printed, and the ratio 2w / 1w is the median of the rounds' ratios."""
     import multiprocessing as mp
 
     text = sized_scene_text(Path(args.tp_scene), args.tp_camera_px, None, 64)
@@ -378,43 +398,56 @@ def throughput(args) -> dict:
     scene_path.write_text(text, encoding="utf-8")
     sensor = args.tp_sensor
     ctx = mp.get_context("spawn")
-    rates: dict[tuple[int, int], float] = {}
-    print(f"\nthroughput: {sensor} on {args.tp_scene} (camera {args.tp_camera_px}^2), "
-          f"{args.tp_seconds:g} s per point, clients {args.tp_clients}; one process per client")
-    for workers in (1, 2):
-        server = Server(scene_path, extra_args=("--workers", str(workers)))
-        try:
-            host, port = server.addresses[sensor]
-            print(f"  workers {workers}: server ready in {server.start_s:.1f} s, RSS {server.rss_mib()[0]:.0f} MiB "
-                  "(main process)")
-            with ctx.Pool(max(args.tp_clients)) as pool:
-                # warm-up: every worker's GL context, shaders and first allocations
+    print(f"\nthroughput: {sensor} on {args.tp_scene} (camera {args.tp_camera_px}^2), {args.tp_seconds:g} s per "
+          f"window, clients {args.tp_clients}, {args.tp_rounds} rounds alternating 1 and 2 workers; one process "
+          "per client")
+    servers = {w: Server(scene_path, extra_args=("--workers", str(w))) for w in (1, 2)}
+    rates: dict[tuple[int, int], list[float]] = {}
+    cpu: dict[tuple[int, int], float] = {}     # server CPU seconds (daemon and workers) over the windows
+    frames: dict[tuple[int, int], int] = {}
+    loads: list[float] = []
+    try:
+        for w, server in servers.items():
+            print(f"  workers {w}: server ready in {server.start_s:.1f} s, RSS {server.rss_mib()[0]:.0f} MiB (main process)")
+        with ctx.Pool(max(args.tp_clients)) as pool:
+            for w, server in servers.items():  # warm-up: every worker's GL context, shaders, first allocations
+                host, port = server.addresses[sensor]
                 now = time.time()
                 pool.map(_tp_client, [(host, port, sensor, 900 + k, now, now + 2.0, args.tp_camera_px)
-                                      for k in range(2 * workers)])
-                for clients in args.tp_clients:
-                    load0 = os.getloadavg()[0]
-                    t_start = time.time() + 1.5  # every client connected before the clock starts
-                    t_end = t_start + args.tp_seconds
-                    counts = pool.map(_tp_client, [(host, port, sensor, k, t_start, t_end, args.tp_camera_px)
-                                                   for k in range(clients)])
-                    rates[(workers, clients)] = sum(counts) / args.tp_seconds
-                    print(f"    {clients:3d} clients: {rates[(workers, clients)]:7.2f} frames/s "
-                          f"({min(counts)}..{max(counts)} frames per client; load average {load0:.1f} before)")
-        finally:
+                                      for k in range(2 * w)])
+            for clients in args.tp_clients:
+                for r in range(args.tp_rounds):
+                    for w in ((1, 2) if r % 2 == 0 else (2, 1)):
+                        host, port = servers[w].addresses[sensor]
+                        loads.append(os.getloadavg()[0])
+                        t_start = time.time() + 1.0  # every client connected before the clock starts
+                        t_end = t_start + args.tp_seconds
+                        cpu0 = _tree_cpu_s(servers[w].proc.pid)
+                        counts = pool.map(_tp_client, [(host, port, sensor, k, t_start, t_end, args.tp_camera_px)
+                                                       for k in range(clients)])
+                        cpu[(w, clients)] = cpu.get((w, clients), 0.0) + _tree_cpu_s(servers[w].proc.pid) - cpu0
+                        frames[(w, clients)] = frames.get((w, clients), 0) + sum(counts)
+                        rates.setdefault((w, clients), []).append(sum(counts) / args.tp_seconds)
+                print(f"    {clients:3d} clients: 1 worker " + " ".join(f"{x:6.2f}" for x in rates[(1, clients)])
+                      + " fps; 2 workers " + " ".join(f"{x:6.2f}" for x in rates[(2, clients)]) + " fps")
+    finally:
+        for server in servers.values():
             server.stop()
-    base = rates[(1, args.tp_clients[0])]
+    m = {k: statistics.median(v) for k, v in rates.items()}
+    ratio = {c: statistics.median([b / a for a, b in zip(rates[(1, c)], rates[(2, c)])]) for c in args.tp_clients}
+    base = m[(1, args.tp_clients[0])]
     print(f"\n{'clients':>7s} {'1 worker fps':>13s} {'2 workers fps':>14s} {'2w / 1w':>8s} "
-          f"{'1w / base':>10s} {'2w / base':>10s}   (base: {args.tp_clients[0]} client, 1 worker)")
-    for clients in args.tp_clients:
-        r1, r2 = rates[(1, clients)], rates[(2, clients)]
-        print(f"{clients:7d} {r1:13.2f} {r2:14.2f} {r2 / r1:8.2f} {r1 / base:10.2f} {r2 / base:10.2f}")
+          f"{'1w / base':>10s} {'2w / base':>10s} {'CPU ms/frame 1w':>16s} {'2w':>6s}   (medians of the rounds; "
+          f"base: {args.tp_clients[0]} client, 1 worker; CPU: the server's processes)")
+    for c in args.tp_clients:
+        cpf = [1e3 * cpu[(w, c)] / max(1, frames[(w, c)]) for w in (1, 2)]
+        print(f"{c:7d} {m[(1, c)]:13.2f} {m[(2, c)]:14.2f} {ratio[c]:8.2f} {m[(1, c)] / base:10.2f} "
+              f"{m[(2, c)] / base:10.2f} {cpf[0]:16.1f} {cpf[1]:6.1f}")
+    print(f"load average (1 min) during the windows: {min(loads):.1f}..{max(loads):.1f} on {os.cpu_count()} CPUs")
     if 4 in args.tp_clients:
-        ratio = rates[(2, 4)] / rates[(1, 4)]
-        print(f"target: 4 clients on 2 workers >= 1.6 x the throughput of 1 worker: {ratio:.2f} "
-              f"({'met' if ratio >= 1.6 else 'NOT met'}); load average (1 min) now {os.getloadavg()[0]:.1f} "
-              f"on {os.cpu_count()} CPUs")
-    return rates
+        print(f"target: 4 clients on 2 workers >= 1.6 x the throughput of 1 worker: {ratio[4]:.2f} "
+              f"({'met' if ratio[4] >= 1.6 else 'NOT met'})")
+    return m
 
 
 def _stall_sender(args) -> int:
@@ -487,7 +520,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tp-scene", default=str(ROOT / "scenes" / "test_small.toml"))
     ap.add_argument("--tp-sensor", default="camera", choices=SENSORS)
     ap.add_argument("--tp-camera-px", type=int, default=256)
-    ap.add_argument("--tp-seconds", type=float, default=8.0)
+    ap.add_argument("--tp-seconds", type=float, default=4.0)
+    ap.add_argument("--tp-rounds", type=int, default=3)
     ap.add_argument("--tp-clients", type=int, nargs="+", default=[1, 4, 16])
     ap.add_argument("--stall", action="store_true", help="only measure how large frames delay another socket")
     ap.add_argument("--stall-mib", type=int, default=60)
@@ -499,8 +533,8 @@ def main(argv=None) -> int:
         stall(args)
         return 0
     if args.throughput_only:
-        if args.tp_seconds <= 0 or min(args.tp_clients) < 1 or args.tp_camera_px < 8:
-            ap.error("--tp-seconds must be > 0, --tp-clients >= 1 and --tp-camera-px >= 8")
+        if args.tp_seconds <= 0 or min(args.tp_clients) < 1 or args.tp_camera_px < 8 or args.tp_rounds < 1:
+            ap.error("--tp-seconds must be > 0, --tp-clients and --tp-rounds >= 1 and --tp-camera-px >= 8")
         throughput(args)
         return 0
     if args.frames < 1 or args.clients < 1 or args.endurance_frames < args.clients:

@@ -24,6 +24,16 @@ an earlier one (same id, t_s and pose) and must give
 bit-identical bytes; every reply's id, sensor and array sizes are checked. The
 server's RSS is sampled through the run and must stay within 5 % of its value
 at the end of the warm-up (the first 10 % of the frames).
+--throughput: the throughput of --tp-clients (default 1, 4 and 16) clients on one daemon
+with --workers 1 and on one with --workers 2, both running (on --tp-scene, default
+scenes/test_small.toml, camera --tp-camera-px square; each client is its own process with
+its own connection, capturing poses 300 m above the ground for --tp-seconds after a common
+start); the two are measured in turn, --tp-rounds times per client count, so that the shared
+machine's load hits both alike: frames per second for each (workers, clients), the ratios to
+1 client on 1 worker and of 2 workers to 1 (target: 4 clients on 2 workers >= 1.6 x 1 worker).
+--stall: on a --tp-scene daemon, a thermal client's capture latency (median and max of
+each phase) alone and while another client sends --stall-mib MiB frames (a capture with a
+large unknown bin field, decoded and validated and answered) back to back on the camera socket.
 Medians are printed; this is a benchmark, not a test (exit status 1 only when
 an endurance check fails).
 """
@@ -90,9 +100,10 @@ def sized_scene_text(path: Path, camera_px: int, thermal_px: tuple[int, int] | N
 class Server:
     """The real daemon as a subprocess on ephemeral loopback ports."""
 
-    def __init__(self, scene_path: Path, timeout_s: float = 1800.0):
+    def __init__(self, scene_path: Path, timeout_s: float = 1800.0, extra_args: tuple[str, ...] = ()):
         t0 = time.perf_counter()
-        self.proc = subprocess.Popen([sys.executable, "-m", "sensor_server.daemon", str(scene_path), "--base-port", "0"],
+        self.proc = subprocess.Popen([sys.executable, "-m", "sensor_server.daemon", str(scene_path), "--base-port", "0",
+                                      *extra_args],
                                      cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         self._ready = threading.Event()
         self.line = ""
@@ -338,6 +349,163 @@ def endurance(args) -> bool:
         print(f"  server stopped with SIGTERM: exit status {rc}")
 
 
+# ---------------------------------------------------------------- throughput
+def _tp_client(args) -> int:
+    """One client process: captures until t_end, returns how many it got (and checks each)."""
+    host, port, sensor, k, t_start, t_end, side = args
+    rng = np.random.default_rng(1000 + k)
+    n = 0
+    with SensorClient.connect(host, port, f"bench-tp-{k}", timeout_s=600.0) as c:
+        while time.time() < t_start:
+            time.sleep(0.005)
+        i = 0
+        while time.time() < t_end:
+            i += 1
+            xy = rng.uniform(-200.0, 200.0, 2)
+            fr = c.capture(k * 1_000_000 + i, 0.1 * i, [xy[0], xy[1], 300.0],
+                           nadir_attitude(rng.uniform(-0.2, 0.2), rng.uniform(-3.1, 3.1)))
+            if sensor in ("camera", "thermal") and fr.image.shape[:2] != (side, side):
+                raise RuntimeError(f"client {k}: frame of shape {fr.image.shape}, expected {side} x {side}")
+            n += 1
+    return n
+
+
+def _tree_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) of a process and its children (the pool's workers)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / tick
+            for task in Path(f"/proc/{p}/task").iterdir():
+                todo += [int(c) for c in (task / "children").read_text().split()]
+        except (OSError, IndexError, ValueError):
+            continue
+    return total
+
+
+def throughput(args) -> dict:
+    """Both daemons (1 and 2 workers) run side by side; for each client count the two are measured
+    in turn, --tp-rounds times, so that a change in the shared machine's load hits both alike;
+    the medians of the rounds are printed, and the ratio 2w / 1w is the median of the rounds' ratios."""
+    import multiprocessing as mp
+
+    text = sized_scene_text(Path(args.tp_scene), args.tp_camera_px, None, 64)
+    tmp = Path(tempfile.mkdtemp(prefix="ts_bench_tp_"))
+    scene_path = tmp / "tp_scene.toml"
+    scene_path.write_text(text, encoding="utf-8")
+    sensor = args.tp_sensor
+    ctx = mp.get_context("spawn")
+    print(f"\nthroughput: {sensor} on {args.tp_scene} (camera {args.tp_camera_px}^2), {args.tp_seconds:g} s per "
+          f"window, clients {args.tp_clients}, {args.tp_rounds} rounds alternating 1 and 2 workers; one process "
+          "per client")
+    servers = {w: Server(scene_path, extra_args=("--workers", str(w))) for w in (1, 2)}
+    rates: dict[tuple[int, int], list[float]] = {}
+    cpu: dict[tuple[int, int], float] = {}     # server CPU seconds (daemon and workers) over the windows
+    frames: dict[tuple[int, int], int] = {}
+    loads: list[float] = []
+    try:
+        for w, server in servers.items():
+            print(f"  workers {w}: server ready in {server.start_s:.1f} s, RSS {server.rss_mib()[0]:.0f} MiB (main process)")
+        with ctx.Pool(max(args.tp_clients)) as pool:
+            for w, server in servers.items():  # warm-up: every worker's GL context, shaders, first allocations
+                host, port = server.addresses[sensor]
+                now = time.time()
+                pool.map(_tp_client, [(host, port, sensor, 900 + k, now, now + 2.0, args.tp_camera_px)
+                                      for k in range(2 * w)])
+            for clients in args.tp_clients:
+                for r in range(args.tp_rounds):
+                    for w in ((1, 2) if r % 2 == 0 else (2, 1)):
+                        host, port = servers[w].addresses[sensor]
+                        loads.append(os.getloadavg()[0])
+                        t_start = time.time() + 1.0  # every client connected before the clock starts
+                        t_end = t_start + args.tp_seconds
+                        cpu0 = _tree_cpu_s(servers[w].proc.pid)
+                        counts = pool.map(_tp_client, [(host, port, sensor, k, t_start, t_end, args.tp_camera_px)
+                                                       for k in range(clients)])
+                        cpu[(w, clients)] = cpu.get((w, clients), 0.0) + _tree_cpu_s(servers[w].proc.pid) - cpu0
+                        frames[(w, clients)] = frames.get((w, clients), 0) + sum(counts)
+                        rates.setdefault((w, clients), []).append(sum(counts) / args.tp_seconds)
+                print(f"    {clients:3d} clients: 1 worker " + " ".join(f"{x:6.2f}" for x in rates[(1, clients)])
+                      + " fps; 2 workers " + " ".join(f"{x:6.2f}" for x in rates[(2, clients)]) + " fps")
+    finally:
+        for server in servers.values():
+            server.stop()
+    m = {k: statistics.median(v) for k, v in rates.items()}
+    ratio = {c: statistics.median([b / a for a, b in zip(rates[(1, c)], rates[(2, c)])]) for c in args.tp_clients}
+    base = m[(1, args.tp_clients[0])]
+    print(f"\n{'clients':>7s} {'1 worker fps':>13s} {'2 workers fps':>14s} {'2w / 1w':>8s} "
+          f"{'1w / base':>10s} {'2w / base':>10s} {'CPU ms/frame 1w':>16s} {'2w':>6s}   (medians of the rounds; "
+          f"base: {args.tp_clients[0]} client, 1 worker; CPU: the server's processes)")
+    for c in args.tp_clients:
+        cpf = [1e3 * cpu[(w, c)] / max(1, frames[(w, c)]) for w in (1, 2)]
+        print(f"{c:7d} {m[(1, c)]:13.2f} {m[(2, c)]:14.2f} {ratio[c]:8.2f} {m[(1, c)] / base:10.2f} "
+              f"{m[(2, c)] / base:10.2f} {cpf[0]:16.1f} {cpf[1]:6.1f}")
+    print(f"load average (1 min) during the windows: {min(loads):.1f}..{max(loads):.1f} on {os.cpu_count()} CPUs")
+    if 4 in args.tp_clients:
+        print(f"target: 4 clients on 2 workers >= 1.6 x the throughput of 1 worker: {ratio[4]:.2f} "
+              f"({'met' if ratio[4] >= 1.6 else 'NOT met'})")
+    return m
+
+
+def _stall_sender(args) -> int:
+    """Send n frames of mib MiB on the camera socket, one after the other; returns how many were answered."""
+    host, port, mib, n = args
+    import socket as _socket
+    import struct as _struct
+
+    import msgpack as _msgpack
+
+    payload = _msgpack.packb({"op": "capture", "id": 1, "t_s": 0.0, "position_m": [0.0, 0.0, 300.0],
+                              "attitude_wxyz": [0.0, 1.0, 0.0, 0.0], "junk": bytes(mib * 2**20)}, use_bin_type=True)
+    data = _struct.pack(">I", len(payload)) + payload
+    done = 0
+    with SensorClient.connect(host, port, "bench-stall", timeout_s=600.0) as c:
+        sock: _socket.socket = c._sock
+        for _ in range(n):
+            sock.sendall(data)
+            if c.receive().op == "frame":
+                done += 1
+    return done
+
+
+def stall(args) -> None:
+    import multiprocessing as mp
+
+    server = Server(Path(args.tp_scene))
+    try:
+        host, port = server.addresses["thermal"]
+        with SensorClient.connect(host, port, "bench-stall-probe", timeout_s=600.0) as probe:
+            def lat(n):
+                ts = []
+                for i in range(n):
+                    t = time.perf_counter()
+                    probe.capture(i + 1, 0.1 * i, [0.0, 0.0, 300.0], [0.0, 1.0, 0.0, 0.0])
+                    ts.append(time.perf_counter() - t)
+                return ts
+            lat(10)
+            alone = lat(200)
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(1) as pool:
+                res = pool.map_async(_stall_sender, [(server.addresses["camera"][0], server.addresses["camera"][1],
+                                                      args.stall_mib, args.stall_frames)])
+                during = []
+                while not res.ready():
+                    during += lat(20)
+                sent = res.get()[0]
+            print(f"\nstall: {args.stall_frames} frames of {args.stall_mib} MiB on the camera socket ({sent} answered); "
+                  f"thermal capture latency, ms (load average {os.getloadavg()[0]:.1f})")
+            for name, ts in (("alone", alone), ("during", during)):
+                print(f"  {name:7s} {len(ts):5d} captures: median {1e3 * med(ts):7.2f}  p99 "
+                      f"{1e3 * float(np.percentile(ts, 99)):7.2f}  max {1e3 * max(ts):7.2f}")
+            rss, hwm = server.rss_mib()
+            print(f"  server VmRSS {rss:.0f} MiB, VmHWM {hwm:.0f} MiB")
+    finally:
+        server.stop()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scene", default=str(DEFAULT_SCENE))
@@ -347,11 +515,34 @@ def main(argv=None) -> int:
     ap.add_argument("--endurance-scene", default=str(ROOT / "scenes" / "test_small.toml"))
     ap.add_argument("--endurance-frames", type=int, default=10_000)
     ap.add_argument("--clients", type=int, default=8)
+    ap.add_argument("--throughput", action="store_true", help="also measure throughput with 1 and 2 workers")
+    ap.add_argument("--throughput-only", action="store_true", help="run only the throughput measurement")
+    ap.add_argument("--tp-scene", default=str(ROOT / "scenes" / "test_small.toml"))
+    ap.add_argument("--tp-sensor", default="camera", choices=SENSORS)
+    ap.add_argument("--tp-camera-px", type=int, default=256)
+    ap.add_argument("--tp-seconds", type=float, default=4.0)
+    ap.add_argument("--tp-rounds", type=int, default=3)
+    ap.add_argument("--tp-clients", type=int, nargs="+", default=[1, 4, 16])
+    ap.add_argument("--stall", action="store_true", help="only measure how large frames delay another socket")
+    ap.add_argument("--stall-mib", type=int, default=60)
+    ap.add_argument("--stall-frames", type=int, default=8)
     args = ap.parse_args(argv)
+    if args.stall:
+        if not 1 <= args.stall_mib <= 63 or args.stall_frames < 1:
+            ap.error("--stall-mib must be in [1, 63] (under the 64 MiB frame limit) and --stall-frames >= 1")
+        stall(args)
+        return 0
+    if args.throughput_only:
+        if args.tp_seconds <= 0 or min(args.tp_clients) < 1 or args.tp_camera_px < 8 or args.tp_rounds < 1:
+            ap.error("--tp-seconds must be > 0, --tp-clients and --tp-rounds >= 1 and --tp-camera-px >= 8")
+        throughput(args)
+        return 0
     if args.frames < 1 or args.clients < 1 or args.endurance_frames < args.clients:
         ap.error("--frames and --clients must be >= 1 and --endurance-frames >= --clients")
     if not args.endurance_only:
         main_run(args)
+    if args.throughput:
+        throughput(args)
     if args.endurance or args.endurance_only:
         ok = endurance(args)
         print(f"endurance: {'PASS' if ok else 'FAIL'}")

@@ -79,10 +79,14 @@ def _lane_loop(pipe, svc: Service) -> None:
         del out, msg
 
 
-def _worker_main(factory: Callable[[], dict[str, Any]], pipes: dict[str, Any], control, parent_pid: int) -> None:
+def _worker_main(factory: Callable[[], dict[str, Any]], pipes: dict[str, Any], control, parent_pid: int,
+                 workers: int) -> None:
     # stdout belongs to the daemon's ready line: anything a backend prints goes to stderr.
     os.dup2(2, 1)
     sys.stdout = sys.stderr
+    # The software rasteriser (Mesa llvmpipe) starts a thread per core in every GL context; with
+    # N workers each gets its share of the cores instead, unless the environment sets it.
+    os.environ.setdefault("LP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // workers)))
     try:
         backends = factory()
         services = {s: Service(s, b) for s, b in backends.items()}
@@ -164,7 +168,7 @@ class WorkerPool:
                 a, b = ctx.Pipe(duplex=True)
                 ours[lane], theirs[lane] = a, b
             c_ours, c_theirs = ctx.Pipe(duplex=True)
-            p = ctx.Process(target=_worker_main, args=(self.factory, theirs, c_theirs, os.getpid()),
+            p = ctx.Process(target=_worker_main, args=(self.factory, theirs, c_theirs, os.getpid(), self.workers),
                             name=f"ts-worker-{w}", daemon=True)
             p.start()
             for b in theirs.values():
@@ -209,25 +213,24 @@ class WorkerPool:
             raise WorkerError(f"no worker lane {lane!r}")
         if self._alive[lane] == 0:
             raise WorkerError(f"every worker process of lane {lane!r} has exited")
-        slot = await self._idle[lane].get()
-        if slot is None:  # the last slot died while we waited
-            self._idle[lane].put_nowait(None)
-            raise WorkerError(f"every worker process of lane {lane!r} has exited")
+        while True:
+            slot = await self._idle[lane].get()
+            if slot is None:  # the last slot died while we waited
+                self._idle[lane].put_nowait(None)
+                raise WorkerError(f"every worker process of lane {lane!r} has exited")
+            if slot.alive:
+                break
         loop = asyncio.get_running_loop()
         try:
             out = await loop.run_in_executor(self._threads, slot.roundtrip, (msg, key))
         except (EOFError, OSError, BrokenPipeError) as exc:
-            slot.alive = False
-            self._alive[lane] -= 1
+            self._retire(slot.worker)
             self.log("worker_exit", lane, None, {"worker": slot.worker, "error": repr(exc),
                                                  "exitcode": self._procs[slot.worker].exitcode})
-            if self._alive[lane] == 0:
-                self._idle[lane].put_nowait(None)
             raise WorkerError(f"worker {slot.worker} exited while computing {msg.op} ({exc!r})") from None
         except BaseException:
             # Cancelled (server shutdown) mid-call: the pipe's state is unknown, retire the slot.
-            slot.alive = False
-            self._alive[lane] -= 1
+            self._retire_slot(slot)
             raise
         self._idle[lane].put_nowait(slot)
         kind = out[0]
@@ -236,6 +239,19 @@ class WorkerPool:
         if kind == "request_error":
             raise RequestError(out[1], out[2], out[3])
         raise WorkerError(out[1], out[2])
+
+    def _retire_slot(self, slot: _Slot) -> None:
+        if slot.alive:
+            slot.alive = False
+            self._alive[slot.lane] -= 1
+            if self._alive[slot.lane] == 0:
+                self._idle[slot.lane].put_nowait(None)  # wakes whoever waits for this lane
+
+    def _retire(self, worker: int) -> None:
+        """A worker process is gone: none of its lanes takes requests any more."""
+        for s in self._slots:
+            if s.worker == worker:
+                self._retire_slot(s)
 
     def close(self) -> None:
         for c in self._controls:

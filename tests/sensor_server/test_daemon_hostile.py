@@ -73,7 +73,7 @@ for line in sys.stdin:
         t = time.perf_counter()
         c.capture(10_000 + i, 0.5, [3.0, 4.0, 30.0], DOWN_WXYZ)
         ts.append(time.perf_counter() - t)
-    print(float(np.median(ts)), flush=True)
+    print(float(np.median(ts)), float(np.percentile(ts, 99)), float(np.max(ts)), flush=True)
 """
 
 
@@ -84,10 +84,15 @@ class Prober:
         self.proc = subprocess.Popen([sys.executable, "-c", PROBER, str(port)], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, text=True, cwd=ROOT)
 
-    def median_s(self, n: int) -> float:
+    def stats_s(self, n: int) -> tuple[float, float, float]:
+        """(median, 99th percentile, max) of n capture round trips, s."""
         self.proc.stdin.write(f"{n}\n")
         self.proc.stdin.flush()
-        return float(self.proc.stdout.readline())
+        med, p99, top = (float(x) for x in self.proc.stdout.readline().split())
+        return med, p99, top
+
+    def median_s(self, n: int) -> float:
+        return self.stats_s(n)[0]
 
     def close(self) -> None:
         self.proc.stdin.close()
@@ -162,22 +167,34 @@ def check_correct(srv: Served) -> None:
     assert f.image.tobytes() == want.tobytes()
 
 
-def run_attack(srv: Served, attack, samples: int = 200, settle_s: float = 0.0) -> dict:
+def run_attack(srv: Served, attack, samples: int = 200, settle_s: float = 0.0, check_median: bool = True) -> dict:
     """Baseline latency, then the attack (a callable that starts its threads and returns a stop
-    function) with latency and memory measured while it runs, then the checks."""
-    base = srv.prober.median_s(samples)
+    function) with latency and memory measured while it runs, then the checks.
+
+    The machine is shared, so its load can change within a test: the baseline is the larger of
+    the medians measured just before and just after the attack, and the attack's median the
+    smallest of up to four rounds while it holds (a burst of other work on the machine does not
+    fail the test; a server that is slowed for the whole attack does).
+    """
+    before = srv.prober.median_s(samples)
     err0 = srv.stderr_bytes
     stop = attack(srv)
+    rounds = []
     try:
-        during = srv.prober.median_s(samples)
+        for _ in range(4):
+            rounds.append(srv.prober.median_s(samples))
+            if min(rounds) <= 2.0 * before + 0.001:
+                break
         rss_during = srv.rss_bytes()
     finally:
         result = stop()
     rss_after = srv.rss_bytes()
+    during = min(rounds)
+    base = before if during <= 2.0 * before + 0.001 else max(before, srv.prober.median_s(samples))
     limit = 1.5 * srv.rss_base + REQUEST_BUDGET + REPLY_BUDGET
     assert max(rss_during, rss_after) < limit, (rss_during, rss_after, srv.rss_base)
     # 2x the baseline median; 1 ms of slack for the scheduler of a shared 2-core machine
-    assert during <= 2.0 * base + 0.001, (during, base)
+    assert during <= 2.0 * base + 0.001 or not check_median, (rounds, before, base)
     time.sleep(settle_s)
     check_correct(srv)
     time.sleep(0.2)
@@ -426,6 +443,60 @@ def test_huge_decodes_are_off_the_io_loop_and_bounded(srv):
     assert outcome.count("heights") >= 3 and outcome.count("heights") + outcome.count(E.BUSY) == 6, outcome
 
 
+def test_a_large_frame_does_not_stall_another_socket(srv):
+    """Decoding and validating a 7 MiB frame happens off the IO loop: the well-behaved client's
+    slowest replies stay within ~50 ms while two clients keep sending such frames (both fit the
+    16 MiB request budget), each a tenth of a second after its last reply."""
+    sent = []
+
+    def attack(s):
+        def big(stop):
+            sk = authed(s.ports["camera"])
+            data = frame({"op": "capture", "id": 1, "t_s": 0.0, "position_m": [0.0, 0.0, 30.0],
+                          "attitude_wxyz": list(DOWN_WXYZ), "junk": bytes(7 * MIB)})
+            i = 0
+            while not stop.is_set():
+                sk.sendall(data)
+                reply = read_error(sk, 10.0)
+                if reply is None or reply["op"] != "frame":
+                    sent.append(reply)
+                    break
+                i += 1
+                stop.wait(0.1)  # spaced: what is measured is the delay one frame causes, not a flood's load
+            sent.append(i)
+            sk.close()
+
+        threads, stop = in_threads([big, big])
+        time.sleep(0.2)
+
+        def finish():
+            stop.set()
+            for t in threads:
+                t.join(20)
+            return {}
+
+        return finish
+
+    stats = {}
+
+    def attack_and_tail(s):
+        stats["base"] = s.prober.stats_s(1000)
+        finish = attack(s)
+        stats["during"] = min((s.prober.stats_s(1000) for _ in range(2)), key=lambda t: t[1])
+        return finish
+
+    # Large frames must be read and decoded, which takes the cores' time; what is checked here
+    # is that no reply waits behind one (the median is checked by the heights attack).
+    run_attack(srv, attack_and_tail, check_median=False)
+    (_, p99_base, _), (med, p99, top) = stats["base"], stats["during"]
+    print({"median_ms": 1e3 * med, "p99_ms": 1e3 * p99, "p99_base_ms": 1e3 * p99_base, "max_ms": 1e3 * top,
+           "big_frames": sum(sent)})
+    assert all(isinstance(n, int) for n in sent) and sum(sent) >= 8, sent
+    # the slowest 1 % of replies are delayed by less than 50 ms (the baseline's own 99th
+    # percentile, measured just before, carries the machine's other load)
+    assert p99 < p99_base + 0.050, stats
+
+
 def test_pre_auth_spam_is_closed_after_one_error(srv):
     outcome = []
 
@@ -507,3 +578,40 @@ def test_an_over_limit_frame_reads_frame_too_large_not_a_reset(srv):
     assert r is not None and r["code"] == E.FRAME_TOO_LARGE and str(MAX_FRAME) in r["message"], r
     assert read_error(sk, 5.0) is None  # then an orderly close
     sk.close()
+
+
+def test_a_low_descriptor_limit_shrinks_the_caps_instead_of_running_out():
+    """With 96 descriptors the four sockets cannot hold 256 connections each: the daemon lowers
+    max_connections to fit (logged once), refuses the rest of a flood with `overloaded`, and
+    never reaches EMFILE (no accept tracebacks)."""
+    child = f"""
+import resource, sys
+resource.setrlimit(resource.RLIMIT_NOFILE, (96, 96))
+sys.path.insert(0, {str(HERE)!r})
+from test_daemon_fakes import make_backends
+from sensor_server.daemon import serve
+serve(make_backends(seed=4), base_port=0)
+"""
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=ROOT)
+    try:
+        ports = {s: p for s, (_, p) in parse_ready_line(proc.stdout.readline().decode()).items()}
+        socks, codes = [], []
+        for _ in range(40):
+            sk = connect(ports["camera"])
+            sk.sendall(frame({"op": "hello", "protocol": 1, "client": "flood"}))
+            socks.append(sk)
+        for sk in socks:
+            r = read_error(sk, 5.0)
+            codes.append(r["op"] if r["op"] != "error" else r["code"])
+        for sk in socks:
+            sk.close()
+        # (96 - 64 reserved) // 4 sockets = 8 connections per socket
+        assert codes.count("hello") == 8 and codes.count(E.OVERLOADED) == 32, codes
+        with SensorClient.connect("127.0.0.1", ports["thermal"], "after-flood") as c:
+            assert c.capture(1, 0.0, [0.0, 0.0, 20.0], DOWN_WXYZ).image.shape == (16, 20)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    err = proc.stderr.read().decode()
+    assert "Traceback" not in err and err.count('"event": "limits"') == 1, err[-2000:]
+    assert "max_connections is now 8" in err

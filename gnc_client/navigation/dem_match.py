@@ -45,6 +45,19 @@ on copies of the DEM window with a new draw of the advertised error model
 its covariance: anisotropic, large along the axis and small across it, and wide where the window
 holds several dips.
 
+**Relief the DEM error makes.** The normal matrix sums the DEM's slopes at the points, and those
+include the slopes of the DEM's own height error: a field of sigma 0.5 m correlated over 8 m has
+slopes of about 0.09 in every direction, more than a canyon floor has along its axis. Read as
+relief, they make the fit sure of a direction the terrain leaves open (the fit then locks onto
+whichever dip of the error lies nearest, and consecutive clouds over the same DEM lock onto the
+same one). So the horizontal block of the normal matrix loses the error's expected share,
+``k * sigma_g^2 * sum(w)`` with ``sigma_g^2`` = :attr:`DemGrid.error_gradient_variance` and
+``k = 1 + margin / sqrt(patches)`` (the measured slope energy of that many independent patches
+scatters by about ``1 / sqrt(patches)`` of itself), before it is inverted. A direction with no
+relief left gets a variance no smaller than the search window's, ``(half-width + correlation)^2``.
+The coarse search spans at least ``min_search_correlations`` correlation lengths, so a second dip
+is seen even when the filter's sigma is small.
+
 :class:`DemGrid` is the DEM as a bilinear surface with its gradient (vectorised).
 """
 from __future__ import annotations
@@ -108,6 +121,19 @@ class DemGrid:
     def height(self, x_m: float, y_m: float) -> float:
         return float(self.sample(x_m, y_m)[0])
 
+    @property
+    def error_gradient_variance(self) -> float:
+        """Variance of one horizontal component of the DEM error's gradient, (m/m)^2.
+
+        The error model of :mod:`scenes.dem_error` (covariance ``sigma^2 exp(-r^2 / (4 rho^2))``,
+        ``rho = correlation_m / 2``) differenced over one cell, as the bilinear surface sees it:
+        ``2 sigma^2 (1 - exp(-cell^2 / (4 rho^2))) / cell^2``.  A fit reads this much slope from the
+        error alone, wherever the terrain has none.
+        """
+        rho = 0.5 * self.correlation_m
+        h = self.cell_m
+        return float(2.0 * self.sigma_m**2 * -np.expm1(-h * h / (4.0 * rho * rho)) / (h * h))
+
 
 @dataclass(frozen=True)
 class DemFix:
@@ -149,7 +175,8 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
                 n_sigma: float = 3.0, max_points: int = 3000, max_grid: int = 25, iterations: int = 10,
                 min_points: int = 100, min_inside_fraction: float = 0.7, huber_k: float = 1.5,
                 tilt_sigma_rad: float = 0.0, bootstrap_draws: int = 0, bootstrap_points: int = 600,
-                rng: np.random.Generator | None = None) -> DemFix:
+                rng: np.random.Generator | None = None, min_search_correlations: float = 2.0,
+                error_relief_margin: float = 4.0) -> DemFix:
     """Register a scene-frame cloud on the DEM (see the module docstring).
 
     ``tilt_sigma_rad`` > 0 also fits a tilt of the cloud about the body's horizontal axes, with
@@ -157,7 +184,9 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     ``bootstrap_draws`` > 0 repeats the fit on that many copies of the DEM with a fresh draw of its
     error (from ``rng``) and adds their spread to the covariance: see "Bootstrap"; each re-fit
     uses an evenly spaced ``bootstrap_points`` of the cloud (the spread is the DEM error's, which
-    a thinner cloud sees the same; 3000 points made the fix 10 times slower, 600 and 1000 score alike)."""
+    a thinner cloud sees the same; 3000 points made the fix 10 times slower, 600 and 1000 score alike).
+    ``min_search_correlations``: the coarse search spans at least this many DEM-error correlation
+    lengths either side. ``error_relief_margin``: see "Relief the DEM error makes" (module text)."""
     if not (np.isfinite(tilt_sigma_rad) and tilt_sigma_rad >= 0.0):
         raise ValueError(f"match_cloud: tilt_sigma_rad must be finite and >= 0, got {tilt_sigma_rad!r}")
     if int(bootstrap_draws) != bootstrap_draws or bootstrap_draws < 0:
@@ -179,8 +208,9 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     # points per independent DEM-error patch: they share one error, so they do not average it
     cells_g = np.unique(np.floor(pts[:, :2] / dem.correlation_m).astype(np.int64), axis=0)
     infl_g = max(1.0, n / max(len(cells_g), 1))
-    # 1. coarse search
-    half = n_sigma * max(float(sigma_xy_m), 0.0)
+    # 1. coarse search, never narrower than min_search_correlations DEM-error lengths: a filter
+    # that is already too sure of itself would otherwise hide the competing dips from the fit
+    half = max(n_sigma * max(float(sigma_xy_m), 0.0), min_search_correlations * dem.correlation_m)
     step = max(dem.cell_m, 2.0 * half / max(max_grid - 1, 1))
     k = int(np.floor(half / step))
     offs = np.arange(-k, k + 1) * step
@@ -269,6 +299,11 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         return _fail("singular normal equations", n)
     cov = s2 * inflation * Ainv[:3, :3]
     cov = 0.5 * (cov + cov.T)
+    # the horizontal information from the terrain's own relief only (module text, "Relief the DEM
+    # error makes"); a direction the terrain does not constrain is known no better than the window
+    cap = (half + dem.correlation_m) ** 2
+    k_relief = 1.0 + error_relief_margin / np.sqrt(max(len(cells), 1))
+    cov = _without_error_relief(cov, k_relief * dem.error_gradient_variance * float(w.sum()) / (s2 * inflation), cap)
     spread = float(np.max(np.linalg.eigvalsh(cov_grid)))
     if spread > step**2 and spread > 4.0 * float(np.max(np.linalg.eigvalsh(cov[:2, :2]))):
         # several dips: report the grid posterior (mean and spread), the local fit is one of them
@@ -286,6 +321,25 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
                               min_inside_fraction=min_inside_fraction, huber_k=huber_k,
                               tilt_sigma_rad=tilt_sigma_rad))
     return fix
+
+
+def _without_error_relief(cov: np.ndarray, relief_information: float, max_variance: float) -> np.ndarray:
+    """``cov`` (3x3, translation) whose horizontal information loses ``relief_information`` (per
+    m^2, in every direction: what the DEM error's slopes gave it) and keeps at least
+    ``1 / max_variance``; the height's correlation with the horizontal is carried along."""
+    C = np.array(cov, float)
+    Hh = 0.5 * (C[:2, :2] + C[:2, :2].T)
+    try:
+        L = np.linalg.cholesky(Hh)
+    except np.linalg.LinAlgError:
+        return C
+    w, V = np.linalg.eigh(np.linalg.inv(Hh) - relief_information * np.eye(2))
+    H_new = (V / np.maximum(w, 1.0 / max_variance)) @ V.T
+    H_new = 0.5 * (H_new + H_new.T)
+    T = np.eye(3)
+    T[:2, :2] = np.linalg.cholesky(H_new) @ np.linalg.inv(L)
+    out = T @ C @ T.T
+    return 0.5 * (out + out.T)
 
 
 def _bootstrap(fix: DemFix, pts: np.ndarray, body_position_m, dem: DemGrid, draws: int,

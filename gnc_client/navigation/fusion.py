@@ -78,6 +78,7 @@ import numpy as np
 from . import ekf_slam as E
 from . import features as FT
 from . import models as M
+from .consistency import ConsistencyConfig, ConsistencyMonitor, Detection
 from .icp import point_to_plane_icp
 from .geometry import quat_to_matrix
 
@@ -246,6 +247,10 @@ class NavigatorConfig:
     # the horizontal error grew 4-6 m in the last 40 s in 4 of the 5 worst runs.  Below this extent
     # (the smaller side of the cloud's bounding box, in DEM cells) only the fix's height is used.
     dem_fix_min_extent_cells: float = 16.0
+    # the windowed chi-square test on each absolute sensor's innovations (consistency.py); on a
+    # detection the covariance is inflated along the offending direction and an event is logged
+    consistency_monitor: bool = True
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
 
 
 #: the prior DEM's height sigma for which the DEM-fix floors of :class:`NavigatorConfig` were measured
@@ -415,6 +420,7 @@ class TerrainRelativeNavigator:
         self._dem_bias_t_s = -np.inf
         self._dem_rejects = 0
         self.dem_fixes = 0
+        self.monitor = ConsistencyMonitor(config.consistency)
 
     # -- bookkeeping -------------------------------------------------------------------------
     @property
@@ -437,8 +443,8 @@ class TerrainRelativeNavigator:
         """Filter time including buffered IMU samples."""
         return self._state.t_s + self._buffer_dt
 
-    def _event(self, t_s: float, kind: str, sensor: str, reason: str, warn: bool = False) -> None:
-        self.events.append({"t_s": float(t_s), "kind": kind, "sensor": sensor, "reason": reason})
+    def _event(self, t_s: float, kind: str, sensor: str, reason: str, warn: bool = False, **fields) -> None:
+        self.events.append({"t_s": float(t_s), "kind": kind, "sensor": sensor, "reason": reason, **fields})
         if warn:
             warnings.warn(f"navigation {kind}: {sensor} at t={t_s:.3f} s: {reason}", E.NavigationWarning, stacklevel=3)
 
@@ -449,6 +455,32 @@ class TerrainRelativeNavigator:
     def drain_events(self) -> list[dict]:
         out, self.events = self.events, []
         return out
+
+    _BLOCKS = {"position": M.P_SL, "velocity": M.V_SL, "attitude": M.TH_SL}
+
+    def _watch(self, sensor: str, t_s: float, rep: E.UpdateReport | None, dof: int, block: str, offset) -> None:
+        """Feed one gated measurement (accepted or rejected) to the consistency monitor and act on
+        a detection at once: the ``block`` covariance grows by the window's innovation second
+        moment, a DEM-fix detection also resets the fix bias, and an event says so."""
+        if not self.config.consistency_monitor or rep is None or len(rep.nis) == 0:
+            return
+        det = self.monitor.add(sensor, t_s, float(rep.nis[0]), dof, block, offset)
+        if det is not None:
+            self._inflate(det)
+
+    def _inflate(self, det: Detection) -> None:
+        st = self.state
+        P = st.covariance.copy()
+        sl = self._BLOCKS[det.block]
+        P[sl, sl] += det.inflation
+        st = replace(st, covariance=P)
+        if det.sensor.endswith(".dem") and st.landmark_index([DEM_BIAS_ID])[0] >= 0:
+            st = E.remove_landmarks(st, [DEM_BIAS_ID])
+        self.state = st
+        w, V = np.linalg.eigh(det.inflation)
+        self._event(det.t_s, "consistency", det.sensor, det.describe(), block=det.block, nis_sum=det.nis_sum,
+                    bound=det.bound, count=det.count, inflation_sigma=float(np.sqrt(max(w[-1], 0.0))),
+                    direction=[float(v) for v in V[:, -1]])
 
     def estimate(self) -> NavEstimate:
         return estimate_of(self.state)
@@ -1027,6 +1059,7 @@ class TerrainRelativeNavigator:
             H_l = {k: Q @ v for k, v in H_l.items()}
         self.state, rep = E.observe_robot(st, "dem_fix", z, H, R, self.config.filter.gate_probability, H_l)
         self.reports.append(rep)
+        self._watch(lid.name + ".dem", t_s, rep, len(z), "position", Q.T @ np.asarray(z, float))
         if rep.n_accepted == 0:
             self._event(t_s, "rejected", lid.name + ".dem", f"fix failed the gate (NIS {float(rep.nis[0]):.1f})")
             self._dem_rejects += 1
@@ -1153,6 +1186,7 @@ class TerrainRelativeNavigator:
         h, H = M.sensor_velocity_model(self.state.velocity_m_per_s, self.state.R_scene_body, self.lidar.T_body_sensor)
         self.state, rep = E.observe_robot(self.state, "velocity", v_meas - h, H, R, self.config.filter.gate_probability)
         self.reports.append(rep)
+        self._watch(self.lidar.name + ".velocity", t_s, rep, 3, "velocity", R_ss @ (v_meas - h))
 
     def velocity_aid(self, t_s: float, velocity_m_per_s, covariance) -> E.UpdateReport | None:
         """Scene-frame velocity measurement with its 3x3 covariance."""
@@ -1179,6 +1213,7 @@ class TerrainRelativeNavigator:
         z = M.attitude_residual(quat_to_matrix(q / np.linalg.norm(q)), h)
         self.state, rep = E.observe_robot(self.state, "attitude", z, H, R, self.config.filter.gate_probability)
         self.reports.append(rep)
+        self._watch("star_tracker", t_s, rep, 3, "attitude", z)
         if rep.n_accepted == 0:
             self._event(t_s, "rejected", "star_tracker", f"attitude failed the gate (NIS {float(rep.nis[0]):.1f})")
         return rep
@@ -1225,6 +1260,7 @@ class TerrainRelativeNavigator:
             H[:, 6:9] = np.asarray(J_attitude, float).reshape(2, 3)
         self.state, rep = E.observe_robot(self.state, "position_fix", xy - h, H, R, self.config.filter.gate_probability)
         self.reports.append(rep)
+        self._watch("map_relative", t_s, rep, 2, "position", np.r_[xy - h, 0.0])
         if rep.n_accepted == 0:
             self._event(t_s, "rejected", "map_relative", f"fix failed the gate (NIS {float(rep.nis[0]):.1f})")
         return rep

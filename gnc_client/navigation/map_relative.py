@@ -240,12 +240,15 @@ def localise(image: np.ndarray, intr: CameraIntrinsics, T_scene_camera: np.ndarr
              omap: OrbitalMap, sigma_xy_m: float, ground_height_m: float = 0.0, n_sigma: float = 3.0,
              min_ncc: float = 0.3, min_peak_ratio: float = 1.15, min_sigma_cells: float = 0.3,
              attitude_sigma_rad: float = 0.0, max_off_nadir_rad: float = np.radians(60.0),
-             max_half_cells: int = 96, min_margin_cells: int = 10, lobe_radius_cells: int = 6) -> MapFix:
+             max_half_cells: int = 96, min_margin_cells: int = 10, lobe_radius_cells: int = 6,
+             max_competing_probability: float = 0.3) -> MapFix:
     """Absolute horizontal fix of the body from one descent image (see module docstring).
 
     ``T_scene_camera`` / ``T_scene_body`` are the *estimated* poses; ``sigma_xy_m`` the current
     horizontal position sigma, which sets the search radius to ``n_sigma`` sigmas (at least 3 cells).
     An attitude error tilts the footprint: ``attitude_sigma_rad`` adds ``(height * sigma)^2``.
+    ``max_competing_probability``: the fix is refused when the other peaks of the correlation hold
+    more than this share of its likelihood (:func:`competing_peaks`); below it they widen the fix.
     """
     T_sc = np.asarray(T_scene_camera, float)
     body_xy = np.asarray(T_scene_body, float)[:2, 3]
@@ -280,6 +283,16 @@ def localise(image: np.ndarray, intr: CameraIntrinsics, T_scene_camera: np.ndarr
     step = np.array([sc - pc, sr - pr], float)
     if second > 0 and peak / second < min_peak_ratio and step @ np.linalg.solve(cov_cr, step) > 9.0:
         return fail(f"ambiguous peak: {peak:.2f} vs {second:.2f}")
+    # every competing peak, however near, widens the fix by where it would put the lander
+    spread_cr, p_other, second_local = competing_peaks(ncc, pr, pc)
+    if p_other > max_competing_probability:
+        return fail(f"ambiguous peak: {p_other:.0%} of the likelihood on other peaks "
+                    f"(peak {peak:.2f}, next {second_local:.2f})")
+    # the larger of the peak's own covariance and the surface's spread, along every direction
+    w_d, V_d = np.linalg.eigh(spread_cr - cov_cr)
+    cov_cr = cov_cr + (V_d * np.maximum(w_d, 0.0)) @ V_d.T
+    if np.isfinite(second_local):
+        second = max(second, second_local)
     off_c = pc + d_cr[0] - margin
     off_r = pr + d_cr[1] - margin
     # the terrain the camera sees lies (off_r, off_c) cells from where the estimate put it:
@@ -308,6 +321,46 @@ def fix_attitude_jacobian(camera_m: np.ndarray, ground_m: np.ndarray) -> np.ndar
         return np.zeros((2, 3))
     P = np.eye(3) - np.outer(d, [0.0, 0.0, 1.0]) / d[2]
     return (s * P @ (-skew(d)))[:2]
+
+
+def competing_peaks(ncc: np.ndarray, pr: int, pc: int, min_samples: float = 4.0,
+                    core_log_likelihood: float = -3.0) -> tuple[np.ndarray, float, float]:
+    """How the whole correlation surface spreads the fix: ``(spread, p_other, best_other)``.
+
+    Each offset is weighed by its likelihood of being the true match. That likelihood is the
+    Fisher transform's: ``z = atanh(NCC)`` scatters by ``1 / sqrt(n - 3)`` for ``n`` independent
+    samples, so an offset ``z_j`` against the best peak's ``z_p`` weighs
+    ``exp(-(n - 3) z_p (z_p - z_j))``. ``n`` is read off the surface itself, as the inverse of the
+    robust variance of the NCC away from the best peak (cells under half its height): terrain
+    that looks alike at many offsets raises that variance and so weighs its competing peaks more.
+    ``spread`` (2x2, cells^2, (col, row)) is the weighted second moment of the offsets about the
+    best peak: where the lander would be if another offset were the true one, a twin peak next
+    to the best one included. ``p_other``: the likelihood's share outside the best peak's core
+    (the connected cells within ``core_log_likelihood`` of it); ``best_other``: the highest NCC
+    outside the core.
+    """
+    ncc = np.asarray(ncc, np.float64)
+    peak = float(ncc[pr, pc])
+    background = ncc[ncc < 0.5 * peak]
+    if not (peak > 0) or background.size < 16:
+        return np.zeros((2, 2)), 0.0, float("nan")
+    mad = float(np.median(np.abs(background - np.median(background))))
+    n_eff = max(1.0 / max((1.4826 * mad) ** 2, 1e-12), min_samples)
+    z = np.arctanh(np.clip(ncc, -0.999, 0.999))
+    z_p = float(z[pr, pc])
+    logw = np.maximum(-max(n_eff - 3.0, 0.0) * z_p * (z_p - z), -60.0)
+    logw = np.minimum(logw, 0.0)        # nothing weighs more than the best peak (sub-cell ripple)
+    w = np.exp(logw)
+    _, labels = cv2.connectedComponents((logw > core_log_likelihood).astype(np.uint8), connectivity=8)
+    core = labels == labels[pr, pc]
+    rows, cols = np.indices(ncc.shape)
+    dc, dr = (cols - pc).astype(float), (rows - pr).astype(float)
+    total = float(w.sum())
+    spread = np.array([[np.sum(w * dc * dc), np.sum(w * dc * dr)],
+                       [np.sum(w * dc * dr), np.sum(w * dr * dr)]]) / total
+    p_other = float(w[~core].sum()) / total
+    best_other = float(ncc[~core].max()) if (~core).any() else float("nan")
+    return spread, p_other, best_other
 
 
 def _fit_peak(ncc: np.ndarray, pr: int, pc: int, peak: float, min_sigma_cells: float, max_sigma_cells: float,

@@ -198,10 +198,89 @@ def _weak_axis_canyon(x, y):
             + 0.4 * np.sin(along / 41.0) + 0.3 * np.cos(along / 27.0 + across / 90.0))
 
 
-def test_bootstrap_covariance_is_calibrated_where_the_fits_own_is_not():
+def _weak_axis_dem(seed: int = 100, cell: float = 4.0, sigma_m: float = 1.0):
+    """The weak-axis canyon as an orbital DEM: truth plus one draw of the stereo error model."""
+    from scenes.dem_error import correlated_error
+
+    xs = -600.0 + cell * np.arange(int(1200 / cell) + 1)
+    X, Y = np.meshgrid(xs, xs)
+    truth = _weak_axis_canyon(X, Y)
+    rng = np.random.default_rng(seed)
+    return DemGrid(truth + correlated_error(rng, truth.shape, sigma_m, 2.0), xs[0], xs[0], cell, sigma_m, 16.0 * cell / 4.0)
+
+
+def test_the_fits_own_covariance_is_calibrated_along_a_weak_axis():
+    """Against the truth, over independent draws of a 1 m DEM error: on a canyon with almost no
+    relief along its axis the plain fit (no bootstrap) must not read the error's slopes as relief.
+    Its d^2 are chi^2_2-like, and the large sigma lies along the axis."""
+    shift = np.array([3.0, -2.0, 1.0])
+    axis = np.array([0.5, 0.87]) / np.linalg.norm([0.5, 0.87])
+    d2, along_sigma, along_err = [], [], []
+    for k in range(14):
+        dem = _weak_axis_dem(100 + k)
+        rng = np.random.default_rng(200 + k)
+        x, y = rng.uniform(-180, 180, 3000), rng.uniform(-180, 180, 3000)
+        cloud = np.stack([x, y, _weak_axis_canyon(x, y) + rng.normal(0, 0.05, 3000)], axis=1) - shift
+        fix = match_cloud(cloud, np.array([0.0, 0.0, 900.0]), dem, sigma_xy_m=4.0, tilt_sigma_rad=np.radians(0.2))
+        assert fix.ok, fix.reason
+        r = fix.offset_m[:2] - shift[:2]
+        C = fix.covariance[:2, :2]
+        d2.append(r @ np.linalg.solve(C, r))
+        along_sigma.append(float(np.sqrt(axis @ C @ axis)))
+        along_err.append(abs(float(r @ axis)))
+    assert 0.3 < np.median(d2) < 4.0                      # chi^2_2 median: 1.39
+    assert np.sum(np.array(d2) > 13.8) <= 1               # chi^2_2 99.9 %: 0.014 of 14 expected
+    assert np.median(along_sigma) > 2.0 * np.median(along_err)
+
+
+def test_fixes_on_a_weak_axis_canyon_never_collapse_the_along_axis_covariance():
+    """Through the navigator: a lander hovering 600 m over the weak-axis canyon takes 30 DEM fixes
+    in 60 s, every one over the same orbital DEM (one draw of its error, as in flight). The fixes
+    pin the position across the axis; along it the terrain says almost nothing, so the filter's
+    sigma there must stay wide enough to hold its error (and must not shrink to a few metres)."""
+    from gnc_client.navigation import ekf_slam as E
+    from gnc_client.navigation import fusion as FU
+    from gnc_client.navigation.geometry import matrix_to_quat
+
+    from . import synthetic as S
+
+    dem = _weak_axis_dem(107, cell=2.0, sigma_m=0.5)
+    axis = np.array([0.5, 0.87, 0.0]) / np.linalg.norm([0.5, 0.87])
+    across = np.array([0.87, -0.5, 0.0]) / np.linalg.norm([0.87, -0.5])
+    R = S.nadir_attitude(0.0)
+    c_true = np.array([20.0, -30.0, 600.0])
+    err0 = 12.0 * axis + 6.0 * across + np.array([0.0, 0.0, 2.0])
+    st = E.initial_state(0.0, c_true + err0, [0, 0, 0], matrix_to_quat(R), sigma_position_m=15.0,
+                         sigma_velocity_m_per_s=0.05, sigma_attitude_rad=1e-4)
+    nav = FU.TerrainRelativeNavigator(st, S.gravity, [], lidar=FU.LidarMount("lidar", np.eye(4), np.radians(20)),
+                                      config=FU.dem_fix_config_for(FU.NavigatorConfig(), dem.sigma_m))
+    nav.dem = dem
+    rng = np.random.default_rng(11)
+    hover = R.T @ np.array([0.0, 0.0, S.G_ENCELADUS])       # specific force of a hover, body frame
+    worst = []
+    for k in range(30):
+        t = 2.0 * (k + 1)
+        for j in range(20):
+            nav.imu(t - 2.0 + 0.1 * (j + 1), hover, np.zeros(3))
+        x = c_true[0] + rng.uniform(-105, 105, 3000)
+        y = c_true[1] + rng.uniform(-105, 105, 3000)
+        scene = np.stack([x, y, _weak_axis_canyon(x, y) + rng.normal(0, 0.05, 3000)], axis=1)
+        nav.dem_fix(t, (scene - c_true) @ R)
+        P = nav.state.position_covariance
+        e = nav.state.position_m - c_true
+        worst.append((float(e @ axis), float(np.sqrt(axis @ P @ axis)), float(e @ across),
+                      float(np.sqrt(across @ P @ across))))
+    e_al, s_al, e_ac, s_ac = np.array(worst).T
+    assert np.all(np.abs(e_al) < 3.0 * s_al), list(zip(e_al.round(1), s_al.round(1)))
+    assert s_al[-1] > 4.0
+    # across the axis the fixes work: the error goes, and the sigma is the DEM-fix bias's floor
+    assert abs(e_ac[-1]) < 1.0 and s_ac[-1] < 4.0
+
+
+def test_the_bootstrap_never_makes_a_weak_axis_fix_over_confident():
     """Against the truth: fix errors over independent draws of a 1 m DEM error (the stereo model).
-    The fit's own covariance reads the error's gradients as relief along the weak axis and is
-    far too small there; with the bootstrap the errors' d^2 are chi^2_2-like."""
+    The bootstrap's spread adds to a fit covariance that already leaves the weak axis open, so
+    the errors' d^2 lie at or under chi^2_2's, and the large sigma lies along the axis."""
     from scenes.dem_error import correlated_error
 
     cell = 4.0
@@ -209,7 +288,7 @@ def test_bootstrap_covariance_is_calibrated_where_the_fits_own_is_not():
     X, Y = np.meshgrid(xs, xs)
     truth = _weak_axis_canyon(X, Y)
     shift = np.array([3.0, -2.0, 1.0])
-    d2_own, d2_boot, majors = [], [], []
+    d2_boot, majors = [], []
     for k in range(14):
         rng = np.random.default_rng(100 + k)
         dem = DemGrid(truth + correlated_error(rng, truth.shape, 1.0, 2.0), xs[0], xs[0], cell, 1.0, 16.0)
@@ -220,13 +299,10 @@ def test_bootstrap_covariance_is_calibrated_where_the_fits_own_is_not():
         assert fix.ok, fix.reason
         assert fix.bootstrap_draws == 8
         r = fix.offset_m[:2] - shift[:2]
-        own = fix.covariance[:2, :2] - fix.bootstrap_covariance[:2, :2]
-        d2_own.append(r @ np.linalg.solve(own, r))
         d2_boot.append(r @ np.linalg.solve(fix.covariance[:2, :2], r))
         w, V = np.linalg.eigh(fix.covariance[:2, :2])
         majors.append(abs(V[:, 1] @ np.array([0.5, 0.87])))
-    assert np.median(d2_own) > 10.0                      # the over-confidence the bootstrap is for
-    assert 0.3 < np.median(d2_boot) < 4.0                # chi^2_2 median: 1.39
+    assert np.median(d2_boot) < 4.0 and np.max(d2_boot) < 13.8     # chi^2_2 median 1.39, 99.9 % 13.8
     assert np.median(majors) > np.cos(np.radians(20.0))  # the large sigma lies along the canyon axis
 
 

@@ -189,3 +189,73 @@ def test_attitude_error_moves_the_fix_as_its_jacobian_says(site):
         d = so3_exp(e) @ d0
         hit = c + d * (g[2] - c[2]) / d[2]
         np.testing.assert_allclose((hit - g)[:2] / 1e-6, J[:, k], rtol=1e-4, atol=1e-3)
+
+
+@pytest.fixture(scope="module")
+def sharp_site():
+    """A 2 m map imaged under the descent's own sun: the correlation peak is high and sharp."""
+    rng = np.random.default_rng(5)
+    n = 1600
+    dem = 6.0 * S.noise_texture(n, rng, ((4, 1.0), (12, 2.0), (30, 3.0)))
+    albedo = 0.6 + 0.1 * S.noise_texture(n, rng, ((2, 1.0), (6, 1.0)))
+    hi = S.shaded(dem, albedo, CELL_HI, np.radians(45), np.radians(30))
+    img = cv2.resize(cv2.GaussianBlur(hi, (0, 0), 1.0), (800, 800), interpolation=cv2.INTER_AREA)
+    return MR.OrbitalMap(img, X0 + 0.5, Y0 - 0.5, 2.0), hi
+
+
+@pytest.mark.parametrize("separation_cells", [6, 7])
+def test_two_near_equal_peaks_are_never_a_sharp_fix(sharp_site, separation_cells):
+    """A map whose every feature appears twice, ``separation_cells`` apart along x (a double
+    exposure; on a canyon floor: ridges and domes that repeat along the axis). The correlation
+    has two peaks of equal height, one lobe radius apart. Either could be the match, so the fix
+    must be refused, or carry the ambiguity: its sigma along x at least half the separation (a
+    50:50 pair has 0.71), with the true position inside its 99.7 % ellipse."""
+    omap, hi = sharp_site
+    img = np.asarray(omap.image, np.float32)
+    twin = MR.OrbitalMap(0.5 * (img + np.roll(img, separation_cells, axis=1)), omap.x0_m, omap.y0_m, omap.cell_m)
+    intr = M.CameraIntrinsics.from_fov(512, 512, np.radians(40))
+    R = S.nadir_attitude(0.3)
+    p_true = np.array([37.0, -52.0, 400.0])
+    image = S.render_nadir(hi, CELL_HI, X0, Y0, intr, transform(R, p_true))
+    p_est = p_true + np.array([6.0, -4.0, 0.0])
+    fix = MR.localise(image, intr, transform(R, p_est), transform(R, p_est), twin, sigma_xy_m=10.0)
+    if not fix.ok:
+        assert "ambiguous" in fix.reason
+        return
+    sigma_x = float(np.sqrt(fix.covariance_xy[0, 0]))
+    err = fix.position_xy_m - p_true[:2]
+    assert sigma_x >= 0.5 * separation_cells * omap.cell_m, (sigma_x, err)
+    assert err @ np.linalg.solve(fix.covariance_xy, err) < 11.8
+
+
+def test_one_sharp_peak_stays_a_sharp_fix(sharp_site):
+    """The same scene without the twin: the fix keeps the peak's own sub-metre sigma."""
+    omap, hi = sharp_site
+    intr = M.CameraIntrinsics.from_fov(512, 512, np.radians(40))
+    R = S.nadir_attitude(0.3)
+    p_true = np.array([37.0, -52.0, 400.0])
+    image = S.render_nadir(hi, CELL_HI, X0, Y0, intr, transform(R, p_true))
+    p_est = p_true + np.array([6.0, -4.0, 0.0])
+    fix = MR.localise(image, intr, transform(R, p_est), transform(R, p_est), omap, sigma_xy_m=10.0)
+    assert fix.ok, fix.reason
+    assert np.all(np.sqrt(np.diag(fix.covariance_xy)) < 1.0)
+    assert np.linalg.norm(fix.position_xy_m - p_true[:2]) < 1.0
+
+
+def test_competing_peaks_weigh_by_their_height():
+    """Two Gaussian peaks on a noisy floor: an equal twin takes half the likelihood and spreads
+    the fix by its offset; a clearly lower one takes next to none."""
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:81, 0:81]
+    floor = 0.05 * rng.standard_normal((81, 81))
+
+    def bump(r, c, h):
+        return h * np.exp(-((yy - r) ** 2 + (xx - c) ** 2) / (2 * 1.5 ** 2))
+
+    twin = (floor + bump(40, 40, 0.7) + bump(40, 48, 0.7)).astype(np.float32)
+    spread, p_other, best_other = MR.competing_peaks(twin, 40, 40)
+    assert 0.3 < p_other < 0.75 and best_other == pytest.approx(0.7, abs=0.08)
+    assert np.sqrt(spread[0, 0]) > 0.5 * 8 and spread[1, 1] < 2.0
+    lower = (floor + bump(40, 40, 0.7) + bump(40, 48, 0.4)).astype(np.float32)
+    spread, p_other, _ = MR.competing_peaks(lower, 40, 40)
+    assert p_other < 1e-3 and np.all(np.abs(spread) < 0.1)

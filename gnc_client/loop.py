@@ -475,7 +475,7 @@ class LandingSimulation:
                     camera=obs.get("camera"), thermal=obs.get("thermal"), sun_dir_scene=self.sun_dir_scene,
                     plume_sources_m=self.plumes_m,
                     exclusion_radius_m=[p.exclusion_radius_m for p in s.plumes] or 25.0, params=self._hda_params,
-                    camera_sunlit=self._camera_sunlit)
+                    camera_sunlit=self._camera_sunlit, position_covariance_m2=est.position_covariance[:2, :2])
         except ValueError as exc:
             self.event("hda", pre_loop=pre_loop, error=str(exc))
             return

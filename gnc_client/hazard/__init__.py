@@ -87,6 +87,10 @@ class HdaParams:
     # the misses lay a median 0.5 m from a flag (20-run campaign, stored maps); 1.25 m with the
     # current Lidar table gives 99.2 % detection at 19 % false alarms (RULES.md).
     hazard_margin_m: float = 1.25
+    # ... grown by this many navigation sigmas along each axis (root-sum-square with the above):
+    # the maps are placed with the navigation estimate, so a flag lies as far from its hazard as
+    # the estimate is off at the time of the map (assess's position_covariance_m2)
+    hazard_margin_nav_sigmas: float = 1.0
     detect_blocks: bool = True
     reach: ReachParams = field(default_factory=ReachParams)
     retarget: RetargetParams = field(default_factory=RetargetParams)
@@ -105,6 +109,9 @@ class HdaParams:
                              f"got {self.camera_variance_max_x_median!r}")
         if not (np.isfinite(self.hazard_margin_m) and self.hazard_margin_m >= 0):
             raise ValueError(f"HdaParams.hazard_margin_m must be finite and >= 0, got {self.hazard_margin_m!r}")
+        if not (np.isfinite(self.hazard_margin_nav_sigmas) and self.hazard_margin_nav_sigmas >= 0):
+            raise ValueError("HdaParams.hazard_margin_nav_sigmas must be finite and >= 0, "
+                             f"got {self.hazard_margin_nav_sigmas!r}")
 
 
 def _stack_clouds(point_clouds_scene_m) -> np.ndarray:
@@ -133,7 +140,8 @@ def assess(*, grid: GridSpec, lander: LanderParams, position_m, velocity_m_per_s
            thermal: ImageObservation | None = None, sun_dir_scene=None, plume_sources_m=(),
            exclusion_radius_m=25.0, params: HdaParams = HdaParams(), rules: RuleSet | None = None,
            rng: np.random.Generator | None = None,
-           camera_sunlit: np.ndarray | None = None) -> tuple[HazardMaps, RetargetDecision]:
+           camera_sunlit: np.ndarray | None = None,
+           position_covariance_m2=None) -> tuple[HazardMaps, RetargetDecision]:
     """One HDA cycle: hazard maps from the sensors, then the retarget decision.
 
     Inputs (scene frame, x east / y north / z up, SI):
@@ -154,6 +162,9 @@ def assess(*, grid: GridSpec, lander: LanderParams, position_m, velocity_m_per_s
         block density is unknown there (NaN in the maps, and its safety rests on
         the variance alone, which fill light or a lamp still shade).  None:
         every cell is taken as sunlit.
+      position_covariance_m2: optional 2x2 (x, y) covariance of the navigation position now,
+        with which the maps are placed: the keep-out margin grows by
+        ``params.hazard_margin_nav_sigmas`` of it along each axis. None: the margin alone.
     Returns ``(HazardMaps, RetargetDecision)``.  Degenerate inputs (no
     points, all NaN, nothing safe) give maps with invalid masks and a "no safe
     site known" decision that keeps the current target; they never raise.
@@ -251,7 +262,16 @@ def assess(*, grid: GridSpec, lander: LanderParams, position_m, velocity_m_per_s
     # ---- safety fusion
     safety, safety_valid = fuse_safety([s_lidar, s_cam, s_th], [lidar_valid, cam_valid, th_valid],
                                        list(params.sensor_confidence))
-    safety = hazard_margin_safety(safety, safety_valid, params.hazard_margin_m / grid.cell_m)
+    placement = None
+    if position_covariance_m2 is not None:
+        placement = np.asarray(position_covariance_m2, dtype=float)
+        if placement.shape != (2, 2) or not np.all(np.isfinite(placement)):
+            raise ValueError(f"assess: position_covariance_m2 must be a finite 2x2, got {np.shape(position_covariance_m2)}")
+        placement = placement / grid.cell_m**2
+        info["margin_nav_sigma_x_m"] = float(np.sqrt(max(placement[0, 0], 0.0))) * grid.cell_m
+        info["margin_nav_sigma_y_m"] = float(np.sqrt(max(placement[1, 1], 0.0))) * grid.cell_m
+    safety = hazard_margin_safety(safety, safety_valid, params.hazard_margin_m / grid.cell_m, placement,
+                                  params.hazard_margin_nav_sigmas)
 
     # ---- landing reasoning
     d_reach, reach_cls, ell = reachability_map(grid, position_m, velocity_m_per_s, ground_z, params.reach)

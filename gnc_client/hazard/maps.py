@@ -113,16 +113,45 @@ def disk_kernel(radius_cells: float) -> np.ndarray:
     return (di**2 + dj**2 <= radius_cells**2 + 1e-9).astype(np.float64)
 
 
-def hazard_margin_safety(safety: np.ndarray, valid: np.ndarray, radius_cells: float) -> np.ndarray:
-    """Each valid cell's safety becomes the lowest valid safety within ``radius_cells`` (a grey
-    erosion over a disk): a keep-out margin around every hazard the sensors flagged, so that
-    thresholding the result flags the hazards grown by the margin. Invalid cells stay NaN and
-    are ignored by their neighbours; radius 0 returns the map unchanged."""
+def ellipse_kernel(shape_cells2: np.ndarray) -> np.ndarray:
+    """0/1 float kernel of the cells ``d = (col, row)`` offsets with ``d^T S^-1 d <= 1`` for the
+    2x2 shape matrix ``S`` (cells^2; a disk of radius r is ``r^2 I``)."""
+    S = np.asarray(shape_cells2, dtype=float).reshape(2, 2)
+    S = 0.5 * (S + S.T)
+    half = np.sqrt(np.clip(np.diag(S), 0.0, None))
+    rc, rr = int(np.floor(half[0] + 1e-9)), int(np.floor(half[1] + 1e-9))
+    di, dj = np.mgrid[-rr:rr + 1, -rc:rc + 1]
+    d = np.stack([dj, di], axis=-1).astype(float)
+    q = np.einsum("...i,ij,...j->...", d, np.linalg.inv(S), d)
+    return (q <= 1.0 + 1e-9).astype(np.float64)
+
+
+def hazard_margin_safety(safety: np.ndarray, valid: np.ndarray, radius_cells: float,
+                         placement_covariance_cells2: np.ndarray | None = None,
+                         placement_sigmas: float = 1.0) -> np.ndarray:
+    """Each valid cell's safety becomes the lowest valid safety within the keep-out margin (a grey
+    erosion), so that thresholding the result flags the hazards grown by the margin. Invalid
+    cells stay NaN and are ignored by their neighbours.
+
+    The margin is a disk of ``radius_cells`` (the sensors' own miss distance) or, with
+    ``placement_covariance_cells2`` (the 2x2 horizontal covariance of the map's placement, the
+    navigation's at the time of the map, in cells^2 on (x, y)), the ellipse
+    ``radius^2 I + placement_sigmas^2 C``: along an axis the navigation knows worse, a flag may
+    lie further from its hazard, so it keeps the lander further away. A margin under one cell
+    returns the map unchanged."""
     s = np.asarray(safety, dtype=float)
     v = np.asarray(valid, dtype=bool) & np.isfinite(s)
-    if radius_cells < 1.0:
+    shape = float(radius_cells) ** 2 * np.eye(2)
+    if placement_covariance_cells2 is not None:
+        C = np.asarray(placement_covariance_cells2, dtype=float).reshape(2, 2)
+        if not np.all(np.isfinite(C)):
+            raise ValueError(f"hazard_margin_safety: placement_covariance_cells2 must be finite, got {C.tolist()}")
+        w, V = np.linalg.eigh(0.5 * (C + C.T))
+        shape = shape + placement_sigmas**2 * (V * np.clip(w, 0.0, None)) @ V.T
+    if np.max(np.sqrt(np.clip(np.diag(shape), 0.0, None))) < 1.0:
         return np.where(v, s, np.nan)
-    kernel = disk_kernel(radius_cells).astype(np.uint8)
+    kernel = (disk_kernel(radius_cells) if placement_covariance_cells2 is None
+              else ellipse_kernel(shape)).astype(np.uint8)
     low = cv2.erode(np.where(v, s, np.inf).astype(np.float32), kernel, borderType=cv2.BORDER_REPLICATE)
     return np.where(v, np.minimum(s, low.astype(float)), np.nan)
 

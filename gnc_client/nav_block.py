@@ -76,9 +76,8 @@ class NavigationBlock:
         self.orbital_map = None
         self.prior_dem: PriorDem | None = None
         # Consecutive frames see the same terrain, so their fix errors are correlated: one fix per
-        # 6 s.  Measured on 23 true-pose renders of the default scene (400-1200 m): across the canyon
-        # the fixes are off by -0.4 +- 1.1 m against a stated sigma of 4-5 m, so their covariance is
-        # used as it is.  Below 300 m the footprint spans under ~50 map cells.
+        # 6 s, with the covariance the matcher states (its competing peaks included). Below 300 m
+        # the footprint spans too few map cells for a correlation to be unique.
         self.map_fix_period_s = 6.0
         self.map_fix_min_altitude_m = 300.0
         self.map_fix_inflation = 1.0

@@ -27,23 +27,18 @@ points on a few patches do not average it down).
 
 **Tilt.** From high gate the lever arms are long: at 1700 m range an attitude error of 0.4 deg
 tilts a 800 m cloud by a height ramp of +-2.5 m, which no translation removes. On a canyon a
-shift along the axis then fits that ramp better than the true shift (seen: the first fix of
-default-scene seed 4150813551 moved the estimate 50 m the wrong way with a 7 m sigma, and every
-later fix failed the gate). With ``tilt_sigma_rad`` > 0 both steps also fit a tilt ``psi`` about
+shift along the axis then fits that ramp better than the true shift, and the fix lands tens of
+metres the wrong way. With ``tilt_sigma_rad`` > 0 both steps also fit a tilt ``psi`` about
 the body's horizontal axes, which moves point i's height by ``psi_x a_y - psi_y a_x``, under a
 zero-mean prior of that sigma (ridge least squares per grid cell; two more columns in
 Gauss-Newton). Its horizontal share is left to the translation, and ``M`` is computed with the
 tilt columns in the normal equations, so the filter still sees how the fix answers the attitude.
 
-**Bootstrap.** The covariance above treats each DEM-error patch as an independent sample, but
-the fit also reads the error's own gradients as relief: on a canyon, whose relief hardly changes
-along its axis, that noise "information" fills the weak direction, and the fit's sigma came out
-0.2-0.3 m where its error over fresh draws of a 1 m DEM error is 2.5-4.5 m rms along the axis
-(default scene, 320-1160 m up, 10 draws per cloud). With ``bootstrap_draws`` the fit is repeated
-on copies of the DEM window with a new draw of the advertised error model
+**Bootstrap.** An empirical check of the covariance: with ``bootstrap_draws`` the fit is
+repeated on copies of the DEM window with a new draw of the advertised error model
 (:func:`scenes.dem_error.correlated_error`), and the spread of those fits about the fit is added to
-its covariance: anisotropic, large along the axis and small across it, and wide where the window
-holds several dips.
+its covariance: anisotropic, large along a canyon's axis and small across it, and wide where the
+window holds several dips.
 
 **Relief the DEM error makes.** The normal matrix sums the DEM's slopes at the points, and those
 include the slopes of the DEM's own height error: a field of sigma 0.5 m correlated over 8 m has

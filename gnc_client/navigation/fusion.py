@@ -147,11 +147,8 @@ class NavigatorConfig:
     max_relative_depth_sigma: float = 0.05   # delayed start waits until sigma_range / range is below
     triangulation_inflation: float = 1.5
     # Triangulation takes the estimated camera centres as exact, but the estimate moves between
-    # views (each update shifts it by decimetres): a baseline error sigma_b gives a depth error
-    # range * sigma_b / baseline, added to the ray-noise term. Without it, landmarks triangulated
-    # over 1-2 m baselines at 30-100 m altitude were placed 9 % too close (median, seed 1002093485,
-    # against ray casts on the truth terrain; Lidar-ranged ones: 0.3 %), and the estimate lagged
-    # the lander's sideways motion by 10-25 %.
+    # views: a baseline error sigma_b adds a depth error range * sigma_b / baseline to the
+    # ray-noise term (without it, short-baseline landmarks come out too close).
     triangulation_baseline_sigma_m: float = 0.5
     # Camera-only landmarks (delayed start) only while the Lidar gives no depth to the frame
     # (Lidar off, failed or out of sync): beside working Lidar depth they only add error.
@@ -163,10 +160,9 @@ class NavigatorConfig:
     lidar_depth_window_px: int = 5
     lidar_depth_step_fraction: float = 0.03   # a window spanning more depth than this is a step
     altimeter_radius_m: float = 30.0
-    # Lidar elevation-image landmarks: off by default.  On the small scene's 32 x 32 Lidar the
-    # elevation-image tracks were mostly wrong (re-observation NIS in the thousands) and the one
-    # that passed the gate moved the velocity by 1.3 m/s (test_small seed 3); the Lidar still gives
-    # the camera landmarks their depth, the ICP velocity and the DEM fixes.
+    # Lidar elevation-image landmarks: off by default, since a coarse Lidar's elevation-image
+    # tracks are mostly false matches; the Lidar still gives the camera landmarks their depth,
+    # the ICP velocity and the DEM fixes.
     lidar_landmarks: bool = False
     velocity_aid: bool = True
     velocity_aid_floor_m_per_s: float = 0.02
@@ -175,77 +171,52 @@ class NavigatorConfig:
     # the estimated relative motion's error over one Lidar period, in the two-sighting check of the
     # Lidar tracks (fusion._lidar_track_check)
     lidar_track_motion_sigma_m: float = 0.2
-    # Lidar tracks only while the relief image's robust spread is this many range sigmas (on the
-    # default scene: 1.16 at 76 m, 1.9-2.4 from 130 to 190 m up, where tracks were good to
-    # 0.3-0.5 m; 1.0, pure range noise, from 38 m down)
+    # Lidar tracks only while the relief image's robust spread is this many range sigmas: under it
+    # the image is range noise and its keypoints do not repeat
     lidar_min_relief_sigmas: float = 1.1
-    # ... and only from a frame where this share of the re-sighted tracks pass the two-sighting
-    # check (at the true poses 0.98-1.0 from 76 to 1300 m up, 0.33-0.40 at 12-38 m)
+    # ... and only from a frame where this share of the re-sighted tracks pass the two-sighting check
     lidar_min_track_pass_fraction: float = 0.6
     silent_after_s: float = 2.0             # a sensor with no frame for this long is reported
     # Lidar-to-DEM fix (dem_match): at most one per period; consecutive clouds overlap and see the
     # same DEM error, so each fix's covariance is inflated by dem_fix_inflation
     dem_fix_period_s: float = 2.0
     dem_fix_inflation: float = 2.0
-    dem_fix_n_sigma: float = 3.0
-    # Measured on the default scene with true poses: the fit's own sigma (0.2-0.4 m) is 10-30x too
-    # small along the canyon axis (errors up to ~15 m, correlated over tens of seconds, where the
-    # terrain hardly changes along the axis) and z carries a steady -0.6 m bias (stereo-DEM
-    # smoothing vs nearest Lidar returns): floor the fix's sigma at these values.  The xy floor
-    # was 6 m before the fit took the cloud's tilt (dem_fix_tilt); with it, seed 3951233564's
-    # fixes above 500 m were 2.5 m off against 5-6 m sigmas (NEES median 1.8), and 4 m took its
-    # NEES inside the band from 40 % to 89 % of the flight.
+    dem_fix_n_sigma: float = 3.0             # the coarse search spans this many position sigmas
+    # Floors of the fix's sigma for the reference DEM (DEM_FIX_FLOORS_REFERENCE_SIGMA_M; scaled by
+    # dem_fix_config_for): the DEM error that consecutive fixes share, and the height's bias from
+    # the stereo DEM's smoothing against the nearest Lidar returns.
     dem_fix_floor_xy_m: float = 4.0
     dem_fix_floor_z_m: float = 0.8
-    # ... and because those errors are correlated over tens of seconds, averaging consecutive fixes
-    # as if independent made the position sigma collapse (3 m sigma with 12 m error along the canyon
-    # on test_small seed 3).  With dem_fix_bias the floors above become the sigma of a 3-D
-    # first-order Gauss-Markov bias (time constant dem_fix_bias_tau_s) carried in the map as one
-    # pseudo-landmark, and only dem_fix_white_xy_m / _z_m of each fix is independent.
+    # With dem_fix_bias the floors are the sigma of a 3-D first-order Gauss-Markov bias (time
+    # constant dem_fix_bias_tau_s) carried in the map as one pseudo-landmark, so consecutive
+    # fixes that share one DEM error do not average it down; only dem_fix_white_xy_m / _z_m of
+    # each fix is independent.
     dem_fix_bias: bool = True
     dem_fix_bias_tau_s: float = 20.0
-    # dem_match "Bootstrap": each fix is repeated on this many fresh draws of the DEM's error, and
-    # their spread (2.5-4.5 m rms along the canyon axis, 0.3-1 m across it, where the fit's own
-    # sigma is 0.2-0.3 m) replaces the isotropic xy floor as the bias's covariance. On the logged
-    # fixes of default seed 937608400 the fixes' d^2 against the truth had a median of 89 with the
-    # fit's covariance and 0.65 with 6 draws of 600 points (two more landings: 0.92 and 0.21;
-    # chi^2_2: 1.39). Off (0: the floors above) by default: on hazard_at_target 6 draws took the
-    # per-flight NEES medians of 10 seeds from 5.6-104 to 5.2-28 at a like error (median 7.8 m
-    # against 9.2 m), but on the default scene the first 4 campaign seeds were worse at the HDA
-    # maps (seed 1969688869: 6-10 m off from 800 m down against 1-1.4 m, 8.2 m at touchdown).
-    # The bootstrap's sigma is about 1.5 times the fixes' real error (the d^2 medians), so the
-    # along-axis position converged slower from the gate; a calibrated scale is the next step.
+    # dem_match "Bootstrap": each fix repeated on this many fresh draws of the DEM's error, whose
+    # spread becomes the bias's covariance (0: off; the floors above). Off by default: the fit's
+    # own covariance already leaves the directions the terrain does not constrain open
+    # (dem_match "Relief the DEM error makes"), at a fraction of the cost.
     dem_fix_bootstrap_draws: int = 0
-    # times the bootstrap's covariance before the filter uses it. 0.45 (the d^2 medians' mean
-    # ratio to chi^2_2's) on four default seeds, at the HDA maps against the floors: one alike
-    # (1969688869: 0.4-2.7 m against 0.8-1.4 m), one a little closer (3813065735: 1.6-4.4 against
-    # 1.9-5.3 m), two worse (937608400: 7.9-12.4 against 1.9-7.0 m; 2240967835: 2.9-5.5 against 0.5-2.9 m); the
-    # persistent DEM error is not a 20 s Gauss-Markov process, whatever its sigma
+    # times the bootstrap's covariance before the filter uses it
     dem_fix_bootstrap_variance_scale: float = 1.0
-    # see _dem_fix_directions; off (inf) by default: at 2.0, 2 of 6 hazard_at_target seeds ended
-    # 20 and 33 m off with NEES medians of 63 and 279 (every fix used: 8 and 21 m, 14.5 and 10.4)
+    # see _dem_fix_directions (inf: every direction of a bootstrapped fix is used)
     dem_fix_max_bias_to_position_sigma: float = float("inf")
     dem_fix_bootstrap_floor_xy_m: float = 0.5   # the least xy sigma of the bias (a few draws can all agree)
     dem_fix_white_xy_m: float = 2.0
     dem_fix_white_z_m: float = 0.3
     dem_fix_tilt: bool = True               # fit the cloud's tilt too (dem_match "Tilt")
-    # The tilt's ridge prior is this times the filter's attitude sigma.  With the attitude sigma
-    # itself, a fix every 2 s re-used the filter's attitude knowledge as if new: low in the
-    # descent the attitude became over-confident (seed 3951233564: median NEES 79 below 50 m).
+    # The tilt's ridge prior is this times the filter's attitude sigma: a fix every 2 s must not
+    # re-use the filter's attitude knowledge as if new.
     dem_fix_tilt_prior_scale: float = 3.0
     # ... but never under this: the fitted tilt also takes the DEM's own correlated height error
-    # (1 m over 16 m patches tilts a fit over a few hundred metres by tenths of a degree), not only
-    # the attitude's. With a star tracker the attitude sigma is arcseconds, the prior then pinned
-    # the tilt, and that DEM tilt went into the horizontal fix: the filter became over-confident
-    # at altitude (default seed 4150813551: 5-8 m off against a 1.8-2.7 m sigma from 75 to 150 s,
-    # 6.3 m at touchdown). With 0.2 deg (what the attitude sigma was without a tracker) the same
-    # seed was 0.5 m off at 165 s with NEES in band 90 % of the flight.
+    # (tenths of a degree over a few hundred metres), which an arcsecond star-tracker attitude
+    # sigma would otherwise pin into the horizontal fix.
     dem_fix_tilt_floor_rad: float = float(np.radians(0.2))
     dem_fix_max_rejects: int = 3            # consecutive gate failures before the position is widened
-    # Low in the descent the cloud covers a few DEM cells (a 20 deg Lidar at 100 m: 9 cells of 4 m),
-    # where a horizontal registration on a 1 m-noisy DEM is a guess: on the 10-run default campaign
-    # the horizontal error grew 4-6 m in the last 40 s in 4 of the 5 worst runs.  Below this extent
-    # (the smaller side of the cloud's bounding box, in DEM cells) only the fix's height is used.
+    # Low in the descent the cloud covers a few DEM cells, where a horizontal registration on a
+    # noisy DEM is a guess: below this extent (the smaller side of the cloud's bounding box, in
+    # DEM cells) only the fix's height is used.
     dem_fix_min_extent_cells: float = 16.0
     # the windowed chi-square test on each absolute sensor's innovations (consistency.py); on a
     # detection the covariance is inflated along the offending direction and an event is logged
@@ -253,28 +224,22 @@ class NavigatorConfig:
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
 
 
-#: the prior DEM's height sigma for which the DEM-fix floors of :class:`NavigatorConfig` were measured
-#: (the shipped scenes' 4 m-post stereo DEM, 1 m sigma correlated over 16 m)
+#: the prior DEM's height sigma for which the DEM-fix floors of :class:`NavigatorConfig` hold
+#: (a 4 m-post stereo DEM, 1 m sigma correlated over 16 m)
 DEM_FIX_FLOORS_REFERENCE_SIGMA_M = 1.0
 
 
 def dem_fix_config_for(config: NavigatorConfig, dem_sigma_m: float) -> NavigatorConfig:
     """``config`` with the DEM-fix floors scaled to a prior DEM of height sigma ``dem_sigma_m``.
 
-    The floors and white parts were measured against the 1 m-sigma DEM. A DEM of finer posts has
-    both a smaller height error and a shorter error correlation (the orbital product's sigma and
+    The floors and white parts hold for the reference DEM. A DEM of finer posts has both a
+    smaller height error and a shorter error correlation (the orbital product's sigma and
     correlation length both scale with its post spacing), and the height floor's smoothing bias
-    shrinks with the posts too, so the floors are scaled linearly with the sigma. That is a model,
-    checked where it is used: on the 20-run default campaign with 2 m posts (0.5 m sigma; session
-    14) the NEES stays in its band for 78-97 % of the flight (at least 80 % in 19 of 20 runs,
-    against 18 of 20 with 4 m posts) and the touchdown error is 0.99 m median against 1.54 m.
-    On a synthetic canyon with almost no relief along its axis (tests' ``_weak_axis_canyon``) the
-    along-axis fix error fell only from 6.9 to 4.8 m rms between 4 m and 2 m posts (1.3 m at 1 m
-    posts): where the terrain itself carries no along-axis information a finer DEM buys less.
-    ``hazard_at_target``'s floor has enough: its touchdown error fell from 9.1 to 2.1 m (median of
-    10 seeds) with 2 m posts.
-    The tilt floor is left alone (a DEM tilt over a few hundred metres also comes from the
-    attitude). A reference-sigma DEM gives ``config`` itself.
+    shrinks with the posts too, so the floors are scaled linearly with the sigma (a model;
+    docs/validation.md holds its checks). Where the terrain itself carries no information along a
+    direction a finer DEM buys little there; the fit's covariance says so (dem_match). The tilt
+    floor is left alone (a DEM tilt over a few hundred metres also comes from the attitude). A
+    reference-sigma DEM gives ``config`` itself.
     """
     s = float(dem_sigma_m)
     if not (math.isfinite(s) and s > 0):
@@ -1064,9 +1029,8 @@ class TerrainRelativeNavigator:
             self._event(t_s, "rejected", lid.name + ".dem", f"fix failed the gate (NIS {float(rep.nis[0]):.1f})")
             self._dem_rejects += 1
             if self._dem_rejects >= cfg.dem_fix_max_rejects:
-                # the filter is confidently wrong (seen: a first fix on a canyon wall pulled z 6 m off
-                # with sigma 1 m and every later fix failed the gate): widen the position by the
-                # innovation so that the next fix can pull it back
+                # the filter is confidently wrong (every fix fails the gate): widen the position by
+                # the innovation so that the next fix can pull it back
                 st = self.state
                 P = st.covariance.copy()
                 widen = Q.T @ np.asarray(z, float)          # the innovation, back on the scene axes
@@ -1096,8 +1060,7 @@ class TerrainRelativeNavigator:
         is at most ``dem_fix_max_bias_to_position_sigma`` times the position's sigma along it: a
         fix that knows a direction far worse than the filter adds next to nothing to the position,
         but its bias slot still takes the innovation, and later fixes then split their innovation
-        against that junk (hazard_at_target seed 3364713721: fixes with a 20-55 m sigma along the
-        canyon axis and a 13 m position sigma, then one fix moved the position 16 m the wrong way).
+        against that junk.
         """
         cfg = self.config
         rows = []

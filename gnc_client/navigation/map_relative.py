@@ -5,8 +5,11 @@ the map's grid), then located in the map by normalised cross-correlation
 (``cv2.matchTemplate`` with ``TM_CCOEFF_NORMED``) over a search window sized from the position
 covariance.  The offset of the correlation peak from where the estimate put the patch is the
 horizontal position error: ``fix = p_est_xy + offset``.  Sub-pixel peak by a parabola fit; the
-fix's covariance comes from the peak's curvature (floored at ``min_sigma_cells`` of a cell) and
-fixes with a weak peak (low NCC, or a second peak nearly as high) are refused.
+fix's covariance comes from the peak's curvature (floored at ``min_sigma_cells`` of a cell),
+widened by every competing peak of the correlation surface (:func:`competing_peaks`: where the
+lander would be if another offset were the match, weighed by its likelihood), so an ambiguous
+fix is never applied with the sigma of its best peak. Fixes with a weak peak (low NCC), or whose
+other peaks hold much of the likelihood, are refused.
 
 Both images are band-pass filtered (difference of Gaussians) before the correlation: the map was
 made at a different illumination and the low frequencies (shading gradients) differ most.
@@ -15,10 +18,9 @@ made at a different illumination and the low frequencies (shading gradients) dif
 ``x = x0_m + col * cell_m``, ``y = y0_m - row * cell_m`` in the scene frame.  The ground under
 the image is ``ground_height_m`` (a plane) or ``dem_m`` sampled on the map grid when given.
 
-**Relighting** (:func:`relit_map`).  The map was imaged from orbit under another sun.  On the
-default scene (descent sun 12 deg high, map sun 25 deg) the cast shadows and the slope shading
-differ so much that descent images correlated with the raw map at NCC 0.05-0.2 from 400 to 1500 m,
-and the few fixes that passed (at 200 m) were 7-11 m off.  The map is therefore relit on board
+**Relighting** (:func:`relit_map`).  The map was imaged from orbit under another sun, and under
+a low descent sun the cast shadows and the slope shading differ so much that descent images
+hardly correlate with the raw map.  The map is therefore relit on board
 with the descent sun (known from the ephemeris): albedo = map image / (shading under the map's sun
 + fill), times the shading under the descent sun, both with cast shadows traced on the map's DEM.
 

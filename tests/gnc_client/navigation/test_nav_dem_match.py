@@ -444,3 +444,16 @@ def test_the_navigation_block_scales_the_floors_to_the_prior_map_it_is_given():
     assert dataclasses.replace(after, **{f: getattr(before, f) for f in _DEM_SIGMA_SCALED_FIELDS}) == before
     nav.attach_prior_map(prior)                     # a second map scales from the config as built
     assert nav.navigator.config == after
+
+
+def test_initial_acquisition_on_the_dem_searches_three_sigma_of_a_poor_estimate(dem):
+    """A DEM fix from a 50 m (1 sigma) estimate that is 2.6 sigma off still finds the terrain."""
+    rng = np.random.default_rng(9)
+    true = _cloud(rng, half=300.0)
+    err = np.array([-95.0, 88.0, 12.0])
+    fix = match_cloud(true - err, np.array([0.0, 0.0, 1500.0]), dem, sigma_xy_m=50.0,
+                      tilt_sigma_rad=np.radians(0.2))
+    assert fix.ok, fix.reason
+    r = fix.offset_m - err
+    assert np.linalg.norm(r[:2]) < 3.0, r
+    assert r @ np.linalg.solve(fix.covariance, r) < 16.3                 # chi^2_3 99.9 %

@@ -259,3 +259,20 @@ def test_competing_peaks_weigh_by_their_height():
     lower = (floor + bump(40, 40, 0.7) + bump(40, 48, 0.4)).astype(np.float32)
     spread, p_other, _ = MR.competing_peaks(lower, 40, 40)
     assert p_other < 1e-3 and np.all(np.abs(spread) < 0.1)
+
+
+@pytest.mark.parametrize("offset", [(-120.0, 90.0), (135.0, 0.0)])
+def test_initial_acquisition_searches_three_sigma_of_a_poor_estimate(site, offset):
+    """A 50 m (1 sigma) initial estimate that is 2.7-3 sigma off: the search window spans three
+    sigma, so the first fix still finds the terrain."""
+    omap, hi_desc, rng = site
+    intr = M.CameraIntrinsics.from_fov(512, 512, np.radians(40))
+    R = S.nadir_attitude(0.3)
+    p_true = np.array([37.0, -52.0, 900.0])
+    img = S.render_nadir(hi_desc, CELL_HI, X0, Y0, intr, transform(R, p_true))
+    p_est = p_true + np.array([offset[0], offset[1], 0.0])
+    fix = MR.localise(img, intr, transform(R, p_est), transform(R, p_est), omap, sigma_xy_m=50.0)
+    assert fix.ok, fix.reason
+    err = fix.position_xy_m - p_true[:2]
+    assert np.linalg.norm(err) < 8.0, err
+    assert err @ np.linalg.solve(fix.covariance_xy, err) < 11.8

@@ -43,15 +43,18 @@ window holds several dips.
 **Relief the DEM error makes.** The normal matrix sums the DEM's slopes at the points, and those
 include the slopes of the DEM's own height error: a field of sigma 0.5 m correlated over 8 m has
 slopes of about 0.09 in every direction, more than a canyon floor has along its axis. Read as
-relief, they make the fit sure of a direction the terrain leaves open (the fit then locks onto
-whichever dip of the error lies nearest, and consecutive clouds over the same DEM lock onto the
-same one). So the horizontal block of the normal matrix loses the error's expected share,
-``k * sigma_g^2 * sum(w)`` with ``sigma_g^2`` = :attr:`DemGrid.error_gradient_variance` and
-``k = 1 + margin / sqrt(patches)`` (the measured slope energy of that many independent patches
-scatters by about ``1 / sqrt(patches)`` of itself), before it is inverted. A direction with no
-relief left gets a variance no smaller than the search window's, ``(half-width + correlation)^2``.
-The coarse search spans at least ``min_search_correlations`` correlation lengths, so a second dip
-is seen even when the filter's sigma is small.
+relief, they make the fit sure of a direction the terrain leaves open. Worse, the error's own
+energy changes with the shift (the sum of squares picks up a dip wherever the error happens to
+fit), so the fit lands in such a dip a few metres off even where the terrain has some relief:
+with noisy regressors the least-squares variance is not ``sigma^2 / I`` but grows as
+``(T + N) / T^2``, ``T`` the terrain's information and ``N`` the error's. Per principal direction
+of the fit's horizontal information ``I``: ``N = sigma_g^2 sum(w) / (s^2 k)`` with ``sigma_g^2`` =
+:attr:`DemGrid.error_gradient_variance`; ``T = I - margin' N`` (``margin' = 1 + margin /
+sqrt(patches)``: the slope energy of that many independent patches scatters by about
+``1 / sqrt(patches)`` of itself); the information kept is ``T^2 / (T + N)``, and a direction with
+none left gets the search window's variance, ``(half-width + correlation)^2``. The coarse search
+spans at least ``min_search_correlations`` correlation lengths, so a second dip is seen even
+when the filter's sigma is small.
 
 :class:`DemGrid` is the DEM as a bilinear surface with its gradient (vectorised).
 """
@@ -297,8 +300,8 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     # the horizontal information from the terrain's own relief only (module text, "Relief the DEM
     # error makes"); a direction the terrain does not constrain is known no better than the window
     cap = (half + dem.correlation_m) ** 2
-    k_relief = 1.0 + error_relief_margin / np.sqrt(max(len(cells), 1))
-    cov = _without_error_relief(cov, k_relief * dem.error_gradient_variance * float(w.sum()) / (s2 * inflation), cap)
+    cov = _without_error_relief(cov, dem.error_gradient_variance * float(w.sum()) / (s2 * inflation),
+                                1.0 + error_relief_margin / np.sqrt(max(len(cells), 1)), cap)
     spread = float(np.max(np.linalg.eigvalsh(cov_grid)))
     if spread > step**2 and spread > 4.0 * float(np.max(np.linalg.eigvalsh(cov[:2, :2]))):
         # several dips: report the grid posterior (mean and spread), the local fit is one of them
@@ -318,18 +321,23 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     return fix
 
 
-def _without_error_relief(cov: np.ndarray, relief_information: float, max_variance: float) -> np.ndarray:
-    """``cov`` (3x3, translation) whose horizontal information loses ``relief_information`` (per
-    m^2, in every direction: what the DEM error's slopes gave it) and keeps at least
-    ``1 / max_variance``; the height's correlation with the horizontal is carried along."""
+def _without_error_relief(cov: np.ndarray, error_information: float, margin: float,
+                          max_variance: float) -> np.ndarray:
+    """``cov`` (3x3, translation) with the horizontal information the terrain really gives (module
+    text, "Relief the DEM error makes"): per principal direction, of the fit's information ``I``
+    the DEM error's slopes gave ``N = error_information`` (per m^2); the terrain's own is
+    ``T = I - margin N`` and what it is worth beside the error's dips is ``T^2 / (T + N)``, kept
+    at least ``1 / max_variance``. The height's correlation with the horizontal is carried along."""
     C = np.array(cov, float)
     Hh = 0.5 * (C[:2, :2] + C[:2, :2].T)
     try:
         L = np.linalg.cholesky(Hh)
     except np.linalg.LinAlgError:
         return C
-    w, V = np.linalg.eigh(np.linalg.inv(Hh) - relief_information * np.eye(2))
-    H_new = (V / np.maximum(w, 1.0 / max_variance)) @ V.T
+    w, V = np.linalg.eigh(np.linalg.inv(Hh))
+    terrain = np.maximum(w - margin * error_information, 0.0)
+    info = np.maximum(terrain**2 / np.maximum(terrain + error_information, 1e-300), 1.0 / max_variance)
+    H_new = (V / info) @ V.T
     H_new = 0.5 * (H_new + H_new.T)
     T = np.eye(3)
     T[:2, :2] = np.linalg.cholesky(H_new) @ np.linalg.inv(L)

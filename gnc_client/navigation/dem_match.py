@@ -56,6 +56,15 @@ none left gets the search window's variance, ``(half-width + correlation)^2``. T
 spans at least ``min_search_correlations`` correlation lengths, so a second dip is seen even
 when the filter's sigma is small.
 
+**Competing dips.** The same error energy decides between dips: where the terrain repeats
+itself along a canyon (ridges, domes, a wall's steps), two offsets tens of metres apart can fit
+the cloud alike, and which one wins is the DEM error's choice. Between two offsets more than a
+correlation length apart the error's sum of squares differs by about
+``sigma_sse = 2 k sigma^2 sqrt(patches)`` (``k`` points per patch), so every local minimum of the
+coarse search weighs ``exp(-(dSSE / sigma_sse)^2 / 2)`` against the best, and the fix's horizontal
+covariance is at least the weighted second moment of their offsets about the best
+(:func:`_competing_dips`): an ambiguous fix is never applied with the sigma of its best dip.
+
 :class:`DemGrid` is the DEM as a bilinear surface with its gradient (vectorised).
 """
 from __future__ import annotations
@@ -173,7 +182,7 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
                 n_sigma: float = 3.0, max_points: int = 3000, max_grid: int = 25, iterations: int = 10,
                 min_points: int = 100, min_inside_fraction: float = 0.7, huber_k: float = 1.5,
                 tilt_sigma_rad: float = 0.0, bootstrap_draws: int = 0, bootstrap_points: int = 600,
-                rng: np.random.Generator | None = None, min_search_correlations: float = 2.0,
+                rng: np.random.Generator | None = None, min_search_correlations: float = 3.0,
                 error_relief_margin: float = 4.0) -> DemFix:
     """Register a scene-frame cloud on the DEM (see the module docstring).
 
@@ -236,8 +245,11 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         dz = np.nanmedian(e, axis=1)
         dev = np.where(inside, (e - dz[:, None]) ** 2, np.inf)
         prior = 0.0
-    # trimmed sum of squares (the worst 10 % of the residuals are blocks, edges, holes)
-    sse = np.partition(dev, keep - 1, axis=1)[:, :keep].sum(axis=1) + prior
+    # trimmed sum of squares (the worst 10 % of the residuals are blocks, edges, holes), each
+    # candidate over the best 90 % of its own points on the DEM and scaled to ``keep`` points: a
+    # cloud partly off the DEM must not make every candidate's sum infinite (the search would then
+    # return its first cell, a corner of the window, as the fix)
+    sse = _trimmed_sse(dev, inside.sum(axis=1), keep) + prior
     sse = np.where(frac >= min_inside_fraction, sse, np.inf)
     b = int(np.argmin(sse))
     t = np.array([ox[b], oy[b], -dz[b]])
@@ -309,6 +321,12 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         t[2] = -float(dz[b])
         cov[:2, :2] = cov_grid
         cov[:2, 2] = cov[2, :2] = 0.0
+    # the other dips of the coarse search, weighed by how far the DEM error's own energy could
+    # lift one above the best (module text, "Competing dips")
+    dips, p_other = _competing_dips(sse, 2 * k + 1, b, np.stack([ox - ox[b], oy - oy[b]], axis=1),
+                                    2.0 * infl_g * dem.sigma_m**2 * np.sqrt(max(len(cells_g), 1)))
+    if p_other > 0.0:
+        cov[:2, :2] = _psd_max(cov[:2, :2], dips)
     # with the tilt in the fit, it absorbs its share of an attitude error
     Mth = translation_attitude_jacobian(Jt, w, lever, A)
     fix = DemFix(True, t, cov, Mth, int(ok.sum()), float(np.sqrt(s2)))
@@ -319,6 +337,47 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
                               min_inside_fraction=min_inside_fraction, huber_k=huber_k,
                               tilt_sigma_rad=tilt_sigma_rad))
     return fix
+
+
+def _trimmed_sse(dev: np.ndarray, n_inside: np.ndarray, keep: int) -> np.ndarray:
+    """Per row: the mean of the smallest 90 % of its ``n_inside`` finite squared residuals, times
+    ``keep`` (rows with fewer than 3 points: inf)."""
+    srt = np.sort(dev, axis=1)
+    k = np.floor(0.9 * np.asarray(n_inside, float)).astype(np.int64)
+    csum = np.cumsum(np.where(np.isfinite(srt), srt, 0.0), axis=1)
+    idx = np.clip(k - 1, 0, srt.shape[1] - 1)
+    total = np.take_along_axis(csum, idx[:, None], axis=1)[:, 0]
+    return np.where(k >= 3, total / np.maximum(k, 1) * keep, np.inf)
+
+
+def _psd_max(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """The smallest-change covariance at least as large as both ``A`` and ``B`` along every
+    direction of ``B - A`` (``A`` plus the positive part of ``B - A``)."""
+    w, V = np.linalg.eigh(0.5 * ((B - A) + (B - A).T))
+    out = A + (V * np.maximum(w, 0.0)) @ V.T
+    return 0.5 * (out + out.T)
+
+
+def _competing_dips(sse: np.ndarray, side: int, best: int, offsets_m: np.ndarray,
+                    sigma_sse: float) -> tuple[np.ndarray, float]:
+    """``(spread, p_other)`` of the coarse search's local minima other than the best: each weighs
+    ``exp(-(dSSE / sigma_sse)^2 / 2)``; ``spread`` (2x2, m^2) is their weighted second moment about
+    the best offset (the best itself at weight 1), ``p_other`` their share of the weight."""
+    grid = np.asarray(sse, float).reshape(side, side)
+    finite = np.where(np.isfinite(grid), grid, np.inf)
+    padded = np.pad(finite, 1, constant_values=np.inf)
+    neigh = np.min(np.stack([padded[1 + di:1 + di + side, 1 + dj:1 + dj + side]
+                             for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]), axis=0)
+    is_min = (finite <= neigh) & np.isfinite(finite)
+    idx = np.flatnonzero(is_min.ravel())
+    idx = idx[idx != best]
+    if idx.size == 0 or not (sigma_sse > 0):
+        return np.zeros((2, 2)), 0.0
+    z = (grid.ravel()[idx] - grid.ravel()[best]) / sigma_sse
+    wts = np.exp(-0.5 * z * z)
+    total = 1.0 + float(wts.sum())
+    d = offsets_m[idx]
+    return np.einsum("k,ki,kj->ij", wts, d, d) / total, float(wts.sum()) / total
 
 
 def _without_error_relief(cov: np.ndarray, error_information: float, margin: float,

@@ -209,13 +209,15 @@ def _weak_axis_dem(seed: int = 100, cell: float = 4.0, sigma_m: float = 1.0):
     return DemGrid(truth + correlated_error(rng, truth.shape, sigma_m, 2.0), xs[0], xs[0], cell, sigma_m, 16.0 * cell / 4.0)
 
 
-def test_the_fits_own_covariance_is_calibrated_along_a_weak_axis():
+def test_the_fits_own_covariance_is_honest_on_a_weak_axis():
     """Against the truth, over independent draws of a 1 m DEM error: on a canyon with almost no
-    relief along its axis the plain fit (no bootstrap) must not read the error's slopes as relief.
-    Its d^2 are chi^2_2-like, and the large sigma lies along the axis."""
+    relief along its axis the plain fit (no bootstrap) must not read the error's slopes or dips
+    as relief. Along the axis its sigma holds the error (the terrain leaves that direction open);
+    across it the fix stays sharp and its sigma is the error's."""
     shift = np.array([3.0, -2.0, 1.0])
     axis = np.array([0.5, 0.87]) / np.linalg.norm([0.5, 0.87])
-    d2, along_sigma, along_err = [], [], []
+    across = np.array([axis[1], -axis[0]])
+    d2, e_al, s_al, e_ac, s_ac = [], [], [], [], []
     for k in range(14):
         dem = _weak_axis_dem(100 + k)
         rng = np.random.default_rng(200 + k)
@@ -226,11 +228,16 @@ def test_the_fits_own_covariance_is_calibrated_along_a_weak_axis():
         r = fix.offset_m[:2] - shift[:2]
         C = fix.covariance[:2, :2]
         d2.append(r @ np.linalg.solve(C, r))
-        along_sigma.append(float(np.sqrt(axis @ C @ axis)))
-        along_err.append(abs(float(r @ axis)))
-    assert 0.3 < np.median(d2) < 4.0                      # chi^2_2 median: 1.39
+        e_al.append(float(r @ axis))
+        s_al.append(float(np.sqrt(axis @ C @ axis)))
+        e_ac.append(float(r @ across))
+        s_ac.append(float(np.sqrt(across @ C @ across)))
+    e_al, s_al, e_ac, s_ac = map(np.array, (e_al, s_al, e_ac, s_ac))
     assert np.sum(np.array(d2) > 13.8) <= 1               # chi^2_2 99.9 %: 0.014 of 14 expected
-    assert np.median(along_sigma) > 2.0 * np.median(along_err)
+    assert np.all(np.abs(e_al) < 3.0 * s_al)
+    assert np.median(s_al) > 2.0 * np.median(np.abs(e_al))
+    assert np.median(s_ac) < 1.5                           # across the axis the fix is still sharp
+    assert 0.3 < np.sqrt(np.mean((e_ac / s_ac) ** 2)) < 2.0
 
 
 def test_fixes_on_a_weak_axis_canyon_never_collapse_the_along_axis_covariance():
@@ -457,3 +464,24 @@ def test_initial_acquisition_on_the_dem_searches_three_sigma_of_a_poor_estimate(
     r = fix.offset_m - err
     assert np.linalg.norm(r[:2]) < 3.0, r
     assert r @ np.linalg.solve(fix.covariance, r) < 16.3                 # chi^2_3 99.9 %
+
+
+def test_a_cloud_partly_off_the_dem_is_still_matched_where_it_lies():
+    """An oblique cloud whose far part (15 % of its points) runs off the DEM's edge: every
+    candidate of the coarse search then misses more points than the trimmed tenth. The search must
+    still compare the candidates on the points they have, not call them all infinite and take its
+    first cell (a corner of the window) as the fix."""
+    dem = _weak_axis_dem(103, cell=2.0, sigma_m=0.5)
+    rng = np.random.default_rng(21)
+    east_edge = dem.x0_m + dem.cell_m * (dem.heights_m.shape[1] - 1)
+    x = rng.uniform(east_edge - 340.0, east_edge + 60.0, 3000)        # 15 % beyond the edge
+    y = rng.uniform(-150.0, 150.0, 3000)
+    shift = np.array([1.5, -1.0, 0.4])
+    cloud = np.stack([x, y, _weak_axis_canyon(x, y) + rng.normal(0, 0.05, 3000)], axis=1) - shift
+    fix = match_cloud(cloud, np.array([east_edge - 150.0, 0.0, 900.0]), dem, sigma_xy_m=6.0,
+                      tilt_sigma_rad=np.radians(0.2))
+    assert fix.ok, fix.reason
+    r = fix.offset_m - shift
+    assert r @ np.linalg.solve(fix.covariance, r) < 16.3            # chi^2_3 99.9 %
+    axis = np.array([0.5, 0.87]) / np.linalg.norm([0.5, 0.87])
+    assert abs(r[:2] @ np.array([axis[1], -axis[0]])) < 1.0           # across the axis: where it lies

@@ -342,12 +342,13 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
 def _trimmed_sse(dev: np.ndarray, n_inside: np.ndarray, keep: int) -> np.ndarray:
     """Per row: the mean of the smallest 90 % of its ``n_inside`` finite squared residuals, times
     ``keep`` (rows with fewer than 3 points: inf)."""
-    srt = np.sort(dev, axis=1)
     k = np.floor(0.9 * np.asarray(n_inside, float)).astype(np.int64)
-    csum = np.cumsum(np.where(np.isfinite(srt), srt, 0.0), axis=1)
-    idx = np.clip(k - 1, 0, srt.shape[1] - 1)
-    total = np.take_along_axis(csum, idx[:, None], axis=1)[:, 0]
-    return np.where(k >= 3, total / np.maximum(k, 1) * keep, np.inf)
+    out = np.full(dev.shape[0], np.inf)
+    for kk in np.unique(k[k >= 3]):          # rows share a few counts: one partition per count
+        rows = np.flatnonzero(k == kk)
+        part = np.partition(dev[rows], kk - 1, axis=1)[:, :kk]
+        out[rows] = part.sum(axis=1) / kk * keep
+    return out
 
 
 def _psd_max(A: np.ndarray, B: np.ndarray) -> np.ndarray:

@@ -27,23 +27,43 @@ points on a few patches do not average it down).
 
 **Tilt.** From high gate the lever arms are long: at 1700 m range an attitude error of 0.4 deg
 tilts a 800 m cloud by a height ramp of +-2.5 m, which no translation removes. On a canyon a
-shift along the axis then fits that ramp better than the true shift (seen: the first fix of
-default-scene seed 4150813551 moved the estimate 50 m the wrong way with a 7 m sigma, and every
-later fix failed the gate). With ``tilt_sigma_rad`` > 0 both steps also fit a tilt ``psi`` about
+shift along the axis then fits that ramp better than the true shift, and the fix lands tens of
+metres the wrong way. With ``tilt_sigma_rad`` > 0 both steps also fit a tilt ``psi`` about
 the body's horizontal axes, which moves point i's height by ``psi_x a_y - psi_y a_x``, under a
 zero-mean prior of that sigma (ridge least squares per grid cell; two more columns in
 Gauss-Newton). Its horizontal share is left to the translation, and ``M`` is computed with the
 tilt columns in the normal equations, so the filter still sees how the fix answers the attitude.
 
-**Bootstrap.** The covariance above treats each DEM-error patch as an independent sample, but
-the fit also reads the error's own gradients as relief: on a canyon, whose relief hardly changes
-along its axis, that noise "information" fills the weak direction, and the fit's sigma came out
-0.2-0.3 m where its error over fresh draws of a 1 m DEM error is 2.5-4.5 m rms along the axis
-(default scene, 320-1160 m up, 10 draws per cloud). With ``bootstrap_draws`` the fit is repeated
-on copies of the DEM window with a new draw of the advertised error model
+**Bootstrap.** An empirical check of the covariance: with ``bootstrap_draws`` the fit is
+repeated on copies of the DEM window with a new draw of the advertised error model
 (:func:`scenes.dem_error.correlated_error`), and the spread of those fits about the fit is added to
-its covariance: anisotropic, large along the axis and small across it, and wide where the window
-holds several dips.
+its covariance: anisotropic, large along a canyon's axis and small across it, and wide where the
+window holds several dips.
+
+**Relief the DEM error makes.** The normal matrix sums the DEM's slopes at the points, and those
+include the slopes of the DEM's own height error: a field of sigma 0.5 m correlated over 8 m has
+slopes of about 0.09 in every direction, more than a canyon floor has along its axis. Read as
+relief, they make the fit sure of a direction the terrain leaves open. Worse, the error's own
+energy changes with the shift (the sum of squares picks up a dip wherever the error happens to
+fit), so the fit lands in such a dip a few metres off even where the terrain has some relief:
+with noisy regressors the least-squares variance is not ``sigma^2 / I`` but grows as
+``(T + N) / T^2``, ``T`` the terrain's information and ``N`` the error's. Per principal direction
+of the fit's horizontal information ``I``: ``N = sigma_g^2 sum(w) / (s^2 k)`` with ``sigma_g^2`` =
+:attr:`DemGrid.error_gradient_variance`; ``T = I - margin' N`` (``margin' = 1 + margin /
+sqrt(patches)``: the slope energy of that many independent patches scatters by about
+``1 / sqrt(patches)`` of itself); the information kept is ``T^2 / (T + N)``, and a direction with
+none left gets the search window's variance, ``(half-width + correlation)^2``. The coarse search
+spans at least ``min_search_correlations`` correlation lengths, so a second dip is seen even
+when the filter's sigma is small.
+
+**Competing dips.** The same error energy decides between dips: where the terrain repeats
+itself along a canyon (ridges, domes, a wall's steps), two offsets tens of metres apart can fit
+the cloud alike, and which one wins is the DEM error's choice. Between two offsets more than a
+correlation length apart the error's sum of squares differs by about
+``sigma_sse = 2 k sigma^2 sqrt(patches)`` (``k`` points per patch), so every local minimum of the
+coarse search weighs ``exp(-(dSSE / sigma_sse)^2 / 2)`` against the best, and the fix's horizontal
+covariance is at least the weighted second moment of their offsets about the best
+(:func:`_competing_dips`): an ambiguous fix is never applied with the sigma of its best dip.
 
 :class:`DemGrid` is the DEM as a bilinear surface with its gradient (vectorised).
 """
@@ -108,6 +128,19 @@ class DemGrid:
     def height(self, x_m: float, y_m: float) -> float:
         return float(self.sample(x_m, y_m)[0])
 
+    @property
+    def error_gradient_variance(self) -> float:
+        """Variance of one horizontal component of the DEM error's gradient, (m/m)^2.
+
+        The error model of :mod:`scenes.dem_error` (covariance ``sigma^2 exp(-r^2 / (4 rho^2))``,
+        ``rho = correlation_m / 2``) differenced over one cell, as the bilinear surface sees it:
+        ``2 sigma^2 (1 - exp(-cell^2 / (4 rho^2))) / cell^2``.  A fit reads this much slope from the
+        error alone, wherever the terrain has none.
+        """
+        rho = 0.5 * self.correlation_m
+        h = self.cell_m
+        return float(2.0 * self.sigma_m**2 * -np.expm1(-h * h / (4.0 * rho * rho)) / (h * h))
+
 
 @dataclass(frozen=True)
 class DemFix:
@@ -149,7 +182,8 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
                 n_sigma: float = 3.0, max_points: int = 3000, max_grid: int = 25, iterations: int = 10,
                 min_points: int = 100, min_inside_fraction: float = 0.7, huber_k: float = 1.5,
                 tilt_sigma_rad: float = 0.0, bootstrap_draws: int = 0, bootstrap_points: int = 600,
-                rng: np.random.Generator | None = None) -> DemFix:
+                rng: np.random.Generator | None = None, min_search_correlations: float = 3.0,
+                error_relief_margin: float = 4.0) -> DemFix:
     """Register a scene-frame cloud on the DEM (see the module docstring).
 
     ``tilt_sigma_rad`` > 0 also fits a tilt of the cloud about the body's horizontal axes, with
@@ -157,7 +191,9 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     ``bootstrap_draws`` > 0 repeats the fit on that many copies of the DEM with a fresh draw of its
     error (from ``rng``) and adds their spread to the covariance: see "Bootstrap"; each re-fit
     uses an evenly spaced ``bootstrap_points`` of the cloud (the spread is the DEM error's, which
-    a thinner cloud sees the same; 3000 points made the fix 10 times slower, 600 and 1000 score alike)."""
+    a thinner cloud sees the same; 3000 points made the fix 10 times slower, 600 and 1000 score alike).
+    ``min_search_correlations``: the coarse search spans at least this many DEM-error correlation
+    lengths either side. ``error_relief_margin``: see "Relief the DEM error makes" (module text)."""
     if not (np.isfinite(tilt_sigma_rad) and tilt_sigma_rad >= 0.0):
         raise ValueError(f"match_cloud: tilt_sigma_rad must be finite and >= 0, got {tilt_sigma_rad!r}")
     if int(bootstrap_draws) != bootstrap_draws or bootstrap_draws < 0:
@@ -179,8 +215,9 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     # points per independent DEM-error patch: they share one error, so they do not average it
     cells_g = np.unique(np.floor(pts[:, :2] / dem.correlation_m).astype(np.int64), axis=0)
     infl_g = max(1.0, n / max(len(cells_g), 1))
-    # 1. coarse search
-    half = n_sigma * max(float(sigma_xy_m), 0.0)
+    # 1. coarse search, never narrower than min_search_correlations DEM-error lengths: a filter
+    # that is already too sure of itself would otherwise hide the competing dips from the fit
+    half = max(n_sigma * max(float(sigma_xy_m), 0.0), min_search_correlations * dem.correlation_m)
     step = max(dem.cell_m, 2.0 * half / max(max_grid - 1, 1))
     k = int(np.floor(half / step))
     offs = np.arange(-k, k + 1) * step
@@ -208,8 +245,11 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         dz = np.nanmedian(e, axis=1)
         dev = np.where(inside, (e - dz[:, None]) ** 2, np.inf)
         prior = 0.0
-    # trimmed sum of squares (the worst 10 % of the residuals are blocks, edges, holes)
-    sse = np.partition(dev, keep - 1, axis=1)[:, :keep].sum(axis=1) + prior
+    # trimmed sum of squares (the worst 10 % of the residuals are blocks, edges, holes), each
+    # candidate over the best 90 % of its own points on the DEM and scaled to ``keep`` points: a
+    # cloud partly off the DEM must not make every candidate's sum infinite (the search would then
+    # return its first cell, a corner of the window, as the fix)
+    sse = _trimmed_sse(dev, inside.sum(axis=1), keep) + prior
     sse = np.where(frac >= min_inside_fraction, sse, np.inf)
     b = int(np.argmin(sse))
     t = np.array([ox[b], oy[b], -dz[b]])
@@ -269,6 +309,11 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         return _fail("singular normal equations", n)
     cov = s2 * inflation * Ainv[:3, :3]
     cov = 0.5 * (cov + cov.T)
+    # the horizontal information from the terrain's own relief only (module text, "Relief the DEM
+    # error makes"); a direction the terrain does not constrain is known no better than the window
+    cap = (half + dem.correlation_m) ** 2
+    cov = _without_error_relief(cov, dem.error_gradient_variance * float(w.sum()) / (s2 * inflation),
+                                1.0 + error_relief_margin / np.sqrt(max(len(cells), 1)), cap)
     spread = float(np.max(np.linalg.eigvalsh(cov_grid)))
     if spread > step**2 and spread > 4.0 * float(np.max(np.linalg.eigvalsh(cov[:2, :2]))):
         # several dips: report the grid posterior (mean and spread), the local fit is one of them
@@ -276,6 +321,12 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         t[2] = -float(dz[b])
         cov[:2, :2] = cov_grid
         cov[:2, 2] = cov[2, :2] = 0.0
+    # the other dips of the coarse search, weighed by how far the DEM error's own energy could
+    # lift one above the best (module text, "Competing dips")
+    dips, p_other = _competing_dips(sse, 2 * k + 1, b, np.stack([ox - ox[b], oy - oy[b]], axis=1),
+                                    2.0 * infl_g * dem.sigma_m**2 * np.sqrt(max(len(cells_g), 1)))
+    if p_other > 0.0:
+        cov[:2, :2] = _psd_max(cov[:2, :2], dips)
     # with the tilt in the fit, it absorbs its share of an attitude error
     Mth = translation_attitude_jacobian(Jt, w, lever, A)
     fix = DemFix(True, t, cov, Mth, int(ok.sum()), float(np.sqrt(s2)))
@@ -286,6 +337,72 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
                               min_inside_fraction=min_inside_fraction, huber_k=huber_k,
                               tilt_sigma_rad=tilt_sigma_rad))
     return fix
+
+
+def _trimmed_sse(dev: np.ndarray, n_inside: np.ndarray, keep: int) -> np.ndarray:
+    """Per row: the mean of the smallest 90 % of its ``n_inside`` finite squared residuals, times
+    ``keep`` (rows with fewer than 3 points: inf)."""
+    k = np.floor(0.9 * np.asarray(n_inside, float)).astype(np.int64)
+    out = np.full(dev.shape[0], np.inf)
+    for kk in np.unique(k[k >= 3]):          # rows share a few counts: one partition per count
+        rows = np.flatnonzero(k == kk)
+        part = np.partition(dev[rows], kk - 1, axis=1)[:, :kk]
+        out[rows] = part.sum(axis=1) / kk * keep
+    return out
+
+
+def _psd_max(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """The smallest-change covariance at least as large as both ``A`` and ``B`` along every
+    direction of ``B - A`` (``A`` plus the positive part of ``B - A``)."""
+    w, V = np.linalg.eigh(0.5 * ((B - A) + (B - A).T))
+    out = A + (V * np.maximum(w, 0.0)) @ V.T
+    return 0.5 * (out + out.T)
+
+
+def _competing_dips(sse: np.ndarray, side: int, best: int, offsets_m: np.ndarray,
+                    sigma_sse: float) -> tuple[np.ndarray, float]:
+    """``(spread, p_other)`` of the coarse search's local minima other than the best: each weighs
+    ``exp(-(dSSE / sigma_sse)^2 / 2)``; ``spread`` (2x2, m^2) is their weighted second moment about
+    the best offset (the best itself at weight 1), ``p_other`` their share of the weight."""
+    grid = np.asarray(sse, float).reshape(side, side)
+    finite = np.where(np.isfinite(grid), grid, np.inf)
+    padded = np.pad(finite, 1, constant_values=np.inf)
+    neigh = np.min(np.stack([padded[1 + di:1 + di + side, 1 + dj:1 + dj + side]
+                             for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj]), axis=0)
+    is_min = (finite <= neigh) & np.isfinite(finite)
+    idx = np.flatnonzero(is_min.ravel())
+    idx = idx[idx != best]
+    if idx.size == 0 or not (sigma_sse > 0):
+        return np.zeros((2, 2)), 0.0
+    z = (grid.ravel()[idx] - grid.ravel()[best]) / sigma_sse
+    wts = np.exp(-0.5 * z * z)
+    total = 1.0 + float(wts.sum())
+    d = offsets_m[idx]
+    return np.einsum("k,ki,kj->ij", wts, d, d) / total, float(wts.sum()) / total
+
+
+def _without_error_relief(cov: np.ndarray, error_information: float, margin: float,
+                          max_variance: float) -> np.ndarray:
+    """``cov`` (3x3, translation) with the horizontal information the terrain really gives (module
+    text, "Relief the DEM error makes"): per principal direction, of the fit's information ``I``
+    the DEM error's slopes gave ``N = error_information`` (per m^2); the terrain's own is
+    ``T = I - margin N`` and what it is worth beside the error's dips is ``T^2 / (T + N)``, kept
+    at least ``1 / max_variance``. The height's correlation with the horizontal is carried along."""
+    C = np.array(cov, float)
+    Hh = 0.5 * (C[:2, :2] + C[:2, :2].T)
+    try:
+        L = np.linalg.cholesky(Hh)
+    except np.linalg.LinAlgError:
+        return C
+    w, V = np.linalg.eigh(np.linalg.inv(Hh))
+    terrain = np.maximum(w - margin * error_information, 0.0)
+    info = np.maximum(terrain**2 / np.maximum(terrain + error_information, 1e-300), 1.0 / max_variance)
+    H_new = (V / info) @ V.T
+    H_new = 0.5 * (H_new + H_new.T)
+    T = np.eye(3)
+    T[:2, :2] = np.linalg.cholesky(H_new) @ np.linalg.inv(L)
+    out = T @ C @ T.T
+    return 0.5 * (out + out.T)
 
 
 def _bootstrap(fix: DemFix, pts: np.ndarray, body_position_m, dem: DemGrid, draws: int,

@@ -315,3 +315,43 @@ def test_caster_heights_are_window_maxima_and_culling_keeps_every_caster():
     sel = TileSelection((np.arange(3),), (np.zeros(3, int),))
     kept = keep_shadow_casters([Level], sel, s, np.array([[0.0, 0.0, 0.0]]), margin_m=0.0)
     assert kept.tiles[0].tolist() == [1]
+
+
+def hills(X, Y):
+    """Gentle hills (slopes below 0.45, under tan 30 deg = 0.58): no cast shadow under a 30 deg sun."""
+    return 1.5 * np.sin(X / 4.0) * np.cos(Y / 5.0) + 0.8 * np.sin((X + Y) / 2.7)
+
+
+def hills_normal(X, Y):
+    gx = 1.5 / 4.0 * np.cos(X / 4.0) * np.cos(Y / 5.0) + 0.8 / 2.7 * np.cos((X + Y) / 2.7)
+    gy = -1.5 / 5.0 * np.sin(X / 4.0) * np.sin(Y / 5.0) + 0.8 / 2.7 * np.cos((X + Y) / 2.7)
+    n = np.stack([-gx, -gy, np.ones_like(X)], -1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def test_shading_ranks_with_the_cosine_of_incidence_on_hills():
+    """Truth shading: each pixel's ground point (ray through the analytic height field) and its
+    analytic normal give cos(incidence); the rendered radiance must rank with it (Spearman)."""
+    from scipy.stats import spearmanr
+
+    from sensor_server.render.raycast import intersect_heightfield
+
+    terr = synthetic_terrain(LEVELS, hills, albedo_fn=lambda X, Y: 0.8 + 0.0 * X)
+    intr = CameraIntrinsics.from_fov(128, 128, 50.0)
+    s = sun(135.0, 30.0)
+    sh = OpticalShading(tuple(s), 14.9, 0.0, detail=False)
+    T = pose(tilt(NADIR, [1, 0, 0], 15.0), [8.0, -12.0, 40.0])
+    r = CameraRenderer(terr, intr, sh, shadows=True)
+    img, _ = r.render_radiance(T, 40.0)
+    r.release()
+    v, u = np.mgrid[0:intr.height_px, 0:intr.width_px]
+    d = intr.rays_optical(u.ravel(), v.ravel()) @ T[:3, :3].T
+    t = intersect_heightfield(hills, T[:3, 3], d, 200.0, n_steps=400, refine=30)
+    ok = np.isfinite(t)
+    p = T[:3, 3] + d[ok] * t[ok, None]
+    assert np.all(np.abs(p[:, 0] - 20.0) < 60.0) and np.all(np.abs(p[:, 1] + 4.0) < 60.0)   # on the fine level
+    cos_i = hills_normal(p[:, 0], p[:, 1]) @ s
+    rho = spearmanr(img.ravel()[ok], cos_i).correlation
+    print("rank correlation radiance vs cos(incidence):", rho)
+    assert ok.mean() > 0.99 and cos_i.std() > 0.1
+    assert rho > 0.80, rho

@@ -3,9 +3,9 @@
 Layout
 ------
 Each level becomes one RGBA32UI texture atlas of packed vertex layers
-(:func:`pack_layers`): height_m, shadow-caster height_m, albedo, ice fraction (material == 1)
-and an auxiliary channel (temperature_K for the optical camera, emitted band
-radiance for the thermal camera), read with a single texelFetch per vertex
+(:func:`pack_layers`): height_m, albedo, ice fraction (material == 1) and the
+consumer's shading layers (emitted band radiance for the thermal camera; the
+baked sun shading and normal of render/bake.py for the optical one), read with a single texelFetch per vertex
 (llvmpipe shades vertices on one thread, so vertex work is what LOD saves);
 there are no vertex buffers. The atlas holds the full-resolution grid and, beside
 it, one prefiltered grid per stride s = 2, 4, ...: the layers box-averaged
@@ -14,10 +14,8 @@ the mean albedo, ice fraction and *radiance* of what it covers instead of
 point samples that alias (a hot fissure narrower than s cells would flicker
 in and out of a thermal image otherwise). A vertex is named by its index in
 the level's (n x n) vertex grid, ``iy * n + ix``, and the vertex shader
-(shaders/terrain.vert) fetches its layers from the grid of its stride. The
-packed normal (numpy, neighbours at +-1 in that grid) is kept in the texel, but
-the fragment shaders shade with face normals from screen derivatives, which
-saves three interpolants per triangle. The level is cut into square
+(shaders/terrain.vert, camera.vert) fetches its layers from the grid of its stride.
+The level is cut into square
 tiles of ``tile_cells`` cells. For every stride s = 1, 2, 4, ... tile_cells
 one *index pattern* is precomputed: the triangles of a tile at stride s, as
 offsets from the tile's first vertex, plus a skirt (a vertical curtain
@@ -40,7 +38,7 @@ the seam even where their heights differ slightly.
 Level of detail: for each tile, the stride is the largest power of two with
 stride * spacing_m <= lod_pixels * d / fx, d the distance from the eye to the
 tile's bounding box, so that a triangle spans about lod_pixels output pixels.
-Tiles outside the view frustum (or the shadow map's light box) are culled.
+Tiles outside the view frustum are culled.
 """
 from __future__ import annotations
 
@@ -248,30 +246,6 @@ def select_tiles(levels: list[LevelTiles], planes: np.ndarray, eye_m: np.ndarray
     return TileSelection(tuple(tiles), tuple(strides))
 
 
-def keep_shadow_casters(levels: list[LevelTiles], selection: TileSelection, to_sun: np.ndarray,
-                        receivers_m: np.ndarray, margin_m: float) -> TileSelection:
-    """Drop the tiles of a shadow-pass selection that cannot shadow any receiver point.
-
-    Along a sun ray ``q(p) = p_z - s_z (s . p)`` is constant (s the unit vector toward the sun),
-    and terrain at ``t`` blocks the ray from a receiver ``f`` only if ``q(t) >= q(f)``: a tile whose
-    highest ``q`` (a linear function: the max is at a corner of its box) is below every receiver's
-    ``q`` lies under all their sun rays.  ``margin_m`` covers receivers between the sample points.
-    Under a low sun the light box reaches a kilometre toward the sun, and most of it is such terrain.
-    """
-    s = np.asarray(to_sun, float) / np.linalg.norm(to_sun)
-    w = np.array([0.0, 0.0, 1.0]) - s[2] * s                   # q(p) = w . p
-    q_min = float(np.min(np.asarray(receivers_m, float) @ w)) - margin_m
-    tiles, strides = [], []
-    for lt, ids, sl in zip(levels, selection.tiles, selection.stride_log2):
-        b = lt.aabb_m[ids]
-        # max of w . p over the box: per axis, the bound that w's sign picks
-        q_max = sum(np.where(w[k] >= 0, b[:, 2 * k + 1], b[:, 2 * k]) * w[k] for k in range(3))
-        keep = q_max >= q_min
-        tiles.append(ids[keep])
-        strides.append(sl[keep])
-    return TileSelection(tuple(tiles), tuple(strides))
-
-
 def indirect_commands(lt: LevelTiles, ids: np.ndarray, stride_log2: np.ndarray) -> np.ndarray:
     """(k, 5) uint32 DrawElementsIndirectCommand rows: count, instances, firstIndex, baseVertex, baseInstance."""
     cmd = np.zeros((ids.size, 5), dtype=np.uint32)
@@ -318,34 +292,36 @@ def box_prefilter(a: np.ndarray, stride: int) -> np.ndarray:
     return out.astype(np.float32)
 
 
-def max_prefilter(h: np.ndarray, stride: int) -> np.ndarray:
-    """Max of an (n, n) grid over the same windows as :func:`box_prefilter` (shadow-caster heights)."""
-    from scipy.ndimage import maximum_filter1d
+def pack_layers(layers: np.ndarray) -> np.ndarray:
+    """(m, m, C) float layers -> (m, m, 4) uint32 texels read by the vertex shaders with one texelFetch.
 
-    size = 2 * (stride // 2) + 1
-    out = np.asarray(h, np.float32)
-    for axis in (0, 1):
-        out = maximum_filter1d(out, size, axis=axis, mode="nearest")
-    return np.ascontiguousarray(out[::stride, ::stride])
-
-
-def pack_layers(layers: np.ndarray, caster_height_m: np.ndarray | None = None) -> np.ndarray:
-    """(m, m, 4) float layers -> (m, m, 4) uint32 texels read by terrain.vert with one texelFetch.
-
-    x: height_m (float32 bits); y: shadow-caster height_m (float32 bits: the max over the
-    prefilter window, so that a coarse caster keeps its crests and its shadow its length; the
-    height itself at stride 1); z: albedo / 2 and ice fraction (packUnorm2x16; albedo up to 2);
-    w: aux (float32 bits).
+    Four channels in (height_m, albedo, ice fraction, aux; the thermal camera, aux its band
+    radiance): x height_m, y aux (float32 bits), z albedo / 2 and ice fraction (packUnorm2x16,
+    albedo up to 2), w 0. Eight channels in (the optical camera's baked shading: height_m,
+    albedo, ice, lit * mu0, mu0, normal x, y, z): x, z as before, y lit * mu0 and mu0
+    (packUnorm2x16), w the unit normal's x and y (packSnorm2x16; renormalised here after the box
+    average, z follows from the unit length: terrain normals point up).
     """
-    out = np.empty(layers.shape, dtype=np.uint32)
+    out = np.zeros(layers.shape[:2] + (4,), dtype=np.uint32)
     out[..., 0] = np.ascontiguousarray(layers[..., 0], dtype=np.float32).view(np.uint32)
-    caster = layers[..., 0] if caster_height_m is None else caster_height_m
-    out[..., 1] = np.ascontiguousarray(caster, dtype=np.float32).view(np.uint32)
-    a = np.rint(np.clip(layers[..., 1] / 2.0, 0.0, 1.0) * 65535.0).astype(np.uint32)
-    ice = np.rint(np.clip(layers[..., 2], 0.0, 1.0) * 65535.0).astype(np.uint32)
-    out[..., 2] = a | (ice << 16)
-    out[..., 3] = np.ascontiguousarray(layers[..., 3], dtype=np.float32).view(np.uint32)
+    a = _unorm16(layers[..., 1] / 2.0)
+    out[..., 2] = a | (_unorm16(layers[..., 2]) << 16)
+    if layers.shape[2] >= 8:
+        out[..., 1] = _unorm16(layers[..., 3]) | (_unorm16(layers[..., 4]) << 16)
+        nrm = layers[..., 5:8].astype(np.float64)
+        nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
+        out[..., 3] = _snorm16(nrm[..., 0]) | (_snorm16(nrm[..., 1]) << 16)
+    else:
+        out[..., 1] = np.ascontiguousarray(layers[..., 3], dtype=np.float32).view(np.uint32)
     return out
+
+
+def _unorm16(x) -> np.ndarray:
+    return np.rint(np.clip(x, 0.0, 1.0) * 65535.0).astype(np.uint32)
+
+
+def _snorm16(x) -> np.ndarray:
+    return (np.rint(np.clip(x, -1.0, 1.0) * 32767.0).astype(np.int32) & 0xFFFF).astype(np.uint32)
 
 
 def layer_atlas(layers: np.ndarray, max_stride_log2: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
@@ -354,12 +330,12 @@ def layer_atlas(layers: np.ndarray, max_stride_log2: int) -> tuple[np.ndarray, l
     grids = [box_prefilter(layers, 1 << k) for k in range(1, max_stride_log2 + 1)]
     width = max(n, sum(g.shape[1] for g in grids))
     height = n + (grids[0].shape[0] if grids else 0)
-    atlas = np.zeros((height, width, layers.shape[2]), dtype=np.uint32)
+    atlas = np.zeros((height, width, 4), dtype=np.uint32)
     atlas[:n, :n] = pack_layers(layers)
     offsets = [(0, 0)]
     x = 0
     for k, g in enumerate(grids, start=1):
-        atlas[n:n + g.shape[0], x:x + g.shape[1]] = pack_layers(g, max_prefilter(layers[..., 0], 1 << k))
+        atlas[n:n + g.shape[0], x:x + g.shape[1]] = pack_layers(g)
         offsets.append((x, n))
         x += g.shape[1]
     return atlas, offsets
@@ -378,9 +354,12 @@ class TerrainGPU:
 
     ``aux``: optional function mapping temperature_K arrays to the fourth layer
     (the thermal camera passes emissivity * L_band(T)) before prefiltering.
+    ``layers``: optional function (level index, level) -> (n, n, 8) float layers in
+    :func:`pack_layers`' order (the optical camera's baked shading), used instead.
     """
 
-    def __init__(self, ctx: moderngl.Context, terrain, tile_cells: int = DEFAULT_TILE_CELLS, aux=None):
+    def __init__(self, ctx: moderngl.Context, terrain, tile_cells: int = DEFAULT_TILE_CELLS, aux=None,
+                 layers=None):
         self.ctx = ctx
         levels = list(terrain.levels)
         if not levels:
@@ -392,9 +371,11 @@ class TerrainGPU:
         self._vaos: dict[tuple[int, int], moderngl.VertexArray] = {}
         self._indirect = None
         self._atlas_offsets = []
-        for lev, hole in zip(levels, level_holes(levels)):
+        for i, (lev, hole) in enumerate(zip(levels, level_holes(levels))):
             lt, idx = build_level_tiles(lev, hole, tile_cells)
-            atlas, offsets = layer_atlas(level_layers(lev, aux), lt.max_stride_log2)
+            lay = level_layers(lev, aux) if layers is None else layers(i, lev)
+            atlas, offsets = layer_atlas(lay, lt.max_stride_log2)
+            del lay
             self._atlas_offsets.append(np.array(offsets + [(0, 0)] * (8 - len(offsets)), dtype=np.int32))
             tex = ctx.texture((atlas.shape[1], atlas.shape[0]), 4, data=np.ascontiguousarray(atlas).tobytes(),
                               dtype="u4")

@@ -85,7 +85,7 @@ class ThermalRenderer:
         tris = self.gpu.draw(p, sel, texture_unit=0)
         raw = np.frombuffer(self.fbo.read(components=1, dtype="f4"), dtype=np.float32)
         img = box_downsample(gl_rows_to_image(raw.reshape(intr_r.height_px, intr_r.width_px)), self.supersample)
-        return img, RenderStats(tris, 0, view.near_m, view.far_m, time.perf_counter() - t0, 0.0)
+        return img, RenderStats(tris, view.near_m, view.far_m, time.perf_counter() - t0)
 
     def release(self) -> None:
         with self.ctx:

@@ -72,12 +72,13 @@ def interleaved_medians(fns: dict, repeat: int) -> dict:
     return out
 
 
-def start_socket(sc, terrain):
+def start_socket(sc, terrain, lod_pixels=0.0):
     """A daemon on loopback serving camera and thermal backends of their own, and a client to each."""
     from gnc_client.client import SensorClient
     from sensor_server.daemon import start_in_thread
 
-    daemon = start_in_thread({"camera": CameraBackend(sc, terrain), "thermal": ThermalBackend(sc, terrain)})
+    kw = {"lod_pixels": lod_pixels} if lod_pixels else {}
+    daemon = start_in_thread({"camera": CameraBackend(sc, terrain, **kw), "thermal": ThermalBackend(sc, terrain)})
     clients = {s: SensorClient.connect(*daemon.addresses[s], "bench-render", timeout_s=120.0)
                for s in ("camera", "thermal")}
     return daemon, clients
@@ -85,10 +86,11 @@ def start_socket(sc, terrain):
 
 def frame_columns(a, sc, terrain):
     """{altitude: {frame_s, base_s, ...}} for the frame and the baseline (the child-process mode)."""
-    backend = CameraBackend(sc, terrain)
+    backend = CameraBackend(sc, terrain, **({"lod_pixels": a.lod_pixels} if a.lod_pixels else {}))
     r = backend.renderer
     base = CameraRenderer(terrain, backend.intrinsics, backend.shading, supersample=sc.sensors.camera.supersample,
-                          shadows=sc.sensors.camera.shadows, gl=r.gl, fragment="trivial.frag")
+                          shadows=sc.sensors.camera.shadows, lod_pixels=r.lod_pixels, gl=r.gl,
+                          fragment="trivial.frag")
     out = {}
     for alt in a.alts:
         p, q = approach_pose(terrain, sc, sc.sensors.camera.mount, alt)
@@ -107,6 +109,8 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=0, help="camera width = height in px (default: the scene's)")
     ap.add_argument("--supersample", type=int, default=0, help="default: the scene's")
     ap.add_argument("--altitudes", default="1000,300,100")
+    ap.add_argument("--lod-pixels", type=float, default=0.0, help="camera triangle legs in output px "
+                    "(default: the camera's)")
     ap.add_argument("--no-socket", action="store_true", help="skip the captures through the daemon's sockets")
     ap.add_argument("--lp-threads", default="", help="comma list of LP_NUM_THREADS values to compare")
     ap.add_argument("--json-frames", action="store_true", help=argparse.SUPPRESS)   # child-process mode
@@ -136,9 +140,9 @@ def main(argv=None):
     cols, backend, base = frame_columns(a, sc, terrain)
     r = backend.renderer
     print(f"camera renderer (EGL: {r.gl.renderer_name}): shading bake + upload {r.bake_s:.2f} s; "
-          f"{cam.width_px}x{cam.height_px}, supersample {cam.supersample}, shadows {cam.shadows}, "
+          f"{cam.width_px}x{cam.height_px}, supersample {cam.supersample}, lod {r.lod_pixels} px, shadows {cam.shadows}, "
           f"sun elevation {sc.illumination.sun_elevation_deg} deg, repeat {a.repeat}")
-    daemon, clients = (None, None) if a.no_socket else start_socket(sc, terrain)
+    daemon, clients = (None, None) if a.no_socket else start_socket(sc, terrain, a.lod_pixels)
     th = ThermalBackend(sc, terrain)
     try:
         print(f"{'alt_m':>6} {'frame_s':>8} {'base_s':>8} {'ratio':>6} {'capture_s':>9} {'socket_s':>8} "
@@ -185,7 +189,8 @@ def main(argv=None):
     for n in [x for x in a.lp_threads.split(",") if x.strip()]:
         env = dict(os.environ, LP_NUM_THREADS=str(int(n)))
         cmd = [sys.executable, __file__, "--json-frames", "--scene", a.scene, "--repeat", str(a.repeat),
-               "--altitudes", a.altitudes, "--size", str(cam.width_px), "--supersample", str(cam.supersample)]
+               "--altitudes", a.altitudes, "--size", str(cam.width_px), "--supersample", str(cam.supersample),
+               "--lod-pixels", str(a.lod_pixels)]
         res = json.loads(subprocess.run(cmd, env=env, capture_output=True, text=True, check=True,
                                         timeout=1800).stdout.strip().splitlines()[-1])
         row = "  ".join(f"{float(k):.0f} m {v['frame_s']:.3f} s (base {v['base_s']:.3f} s, ratio {v['ratio']:.2f})"

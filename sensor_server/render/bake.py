@@ -18,8 +18,9 @@ of in a shadow pass and per-fragment noise every frame:
   shadow edge is anti-aliased over one cell instead of stepping.
 * Normals from central differences of the level grid.
 * Detail: world-anchored 2-D value noise (albedo and bump slope per octave,
-  octaves rotated against each other), kept down to wavelengths of four grid
-  cells and faded out at two (the grid cannot carry finer detail).
+  octaves rotated against each other), kept down to wavelengths of two grid
+  cells and faded out at one (the grid cannot carry finer detail; sampled at the
+  vertices it is fixed to the ground, so it cannot flicker).
 
 :func:`camera_layers` returns the (n, n, 8) float32 layers the camera's vertex
 shader (shaders/camera.vert) shades from: height, albedo (with the detail), ice
@@ -195,7 +196,7 @@ def detail_fields(level, shading) -> tuple[np.ndarray, np.ndarray]:
     X, Y = np.meshgrid(float(level.origin_m[0]) + sp * np.arange(n), float(level.origin_m[1]) + sp * np.arange(n))
     lam = float(shading.detail_wavelength_m)
     for k in range(int(shading.detail_octaves)):
-        fade = min(max(lam / sp * 0.5 - 1.0, 0.0), 1.0)     # full at 4 cells per wavelength, none at 2
+        fade = min(max(lam / sp - 1.0, 0.0), 1.0)           # full at 2 cells per wavelength, none at 1
         if fade <= 0.0:
             break
         a = 0.6435 * (k + 1)                                 # each octave turned by ~37 deg (3-4-5 angle)

@@ -51,6 +51,10 @@ from .terrain_gpu import DEFAULT_TILE_CELLS, TerrainGPU, frustum_planes
 # one thread for set-up; at 2.83 px (1-4 px^2) a 1024^2 frame drew twice the triangles for no
 # gain in ORB matches (bench_render.py, test_render_orb.py).
 DEFAULT_LOD_PIXELS = 4.0
+# The optical camera's triangles are half as long: it shades per vertex (the baked sun shading
+# and detail), so its texture is no finer than its vertices, and ORB tracking at 800-1000 m
+# needs texture at 2 output pixels (bench_orb_tracking.py).
+CAMERA_LOD_PIXELS = 2.0
 
 # ---------------------------------------------------------------------------
 # Pinhole model and GL matrices
@@ -287,7 +291,7 @@ class CameraRenderer:
     """
 
     def __init__(self, terrain, intrinsics: CameraIntrinsics, shading: OpticalShading, *, supersample: int = 1,
-                 shadows: bool = True, lod_pixels: float = DEFAULT_LOD_PIXELS,
+                 shadows: bool = True, lod_pixels: float = CAMERA_LOD_PIXELS,
                  tile_cells: int = DEFAULT_TILE_CELLS, gl: ThreadBoundContext | None = None,
                  fragment: str = "camera.frag"):
         if supersample < 1:
@@ -381,7 +385,7 @@ class CameraBackend:
 
     sensor = "camera"
 
-    def __init__(self, scene, terrain, *, detail: bool = True, lod_pixels: float = DEFAULT_LOD_PIXELS,
+    def __init__(self, scene, terrain, *, detail: bool = True, lod_pixels: float = CAMERA_LOD_PIXELS,
                  tile_cells: int = DEFAULT_TILE_CELLS):
         cam = scene.sensors.camera
         self.scene = scene

@@ -276,20 +276,25 @@ def terrain_bounds_box_m(levels) -> np.ndarray:
 
 def box_prefilter(a: np.ndarray, stride: int) -> np.ndarray:
     """Mean of an (n, n, C) grid over [i s - s/2, i s + s/2]^2 (clipped to the grid) at every s-th vertex."""
+    return box_prefilters(a, [stride])[0]
+
+
+def box_prefilters(a: np.ndarray, strides) -> list[np.ndarray]:
+    """:func:`box_prefilter` for several strides, sharing the running sum down the columns."""
     n = a.shape[0]
-    idx = np.arange(0, n, stride)
-    lo = np.clip(idx - stride // 2, 0, n - 1)
-    hi = np.clip(idx + stride // 2, 0, n - 1)
-    cnt = (hi - lo + 1).astype(np.float64)
-    out = a.astype(np.float64)
-    for axis in (0, 1):
-        cs = np.cumsum(out, axis=axis)
-        cs = np.concatenate([np.zeros_like(np.take(cs, [0], axis=axis)), cs], axis=axis)
-        sums = np.take(cs, hi + 1, axis=axis) - np.take(cs, lo, axis=axis)
-        shape = [1, 1, 1]
-        shape[axis] = -1
-        out = sums / cnt.reshape(shape)
-    return out.astype(np.float32)
+    cs0 = np.cumsum(a.astype(np.float64), axis=0)
+    cs0 = np.concatenate([np.zeros_like(cs0[:1]), cs0], axis=0)
+    out = []
+    for stride in strides:
+        idx = np.arange(0, n, stride)
+        lo = np.clip(idx - stride // 2, 0, n - 1)
+        hi = np.clip(idx + stride // 2, 0, n - 1)
+        cnt = (hi - lo + 1).astype(np.float64)
+        rows = (cs0[hi + 1] - cs0[lo]) / cnt[:, None, None]
+        cs = np.cumsum(rows, axis=1)
+        cs = np.concatenate([np.zeros_like(cs[:, :1]), cs], axis=1)
+        out.append(((cs[:, hi + 1] - cs[:, lo]) / cnt[None, :, None]).astype(np.float32))
+    return out
 
 
 def pack_layers(layers: np.ndarray) -> np.ndarray:
@@ -327,7 +332,7 @@ def _snorm16(x) -> np.ndarray:
 def layer_atlas(layers: np.ndarray, max_stride_log2: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """The (H, W, 4) uint32 atlas: full grid at (0, 0), prefiltered stride-2^k grids side by side below it."""
     n = layers.shape[0]
-    grids = [box_prefilter(layers, 1 << k) for k in range(1, max_stride_log2 + 1)]
+    grids = box_prefilters(layers, [1 << k for k in range(1, max_stride_log2 + 1)])
     width = max(n, sum(g.shape[1] for g in grids))
     height = n + (grids[0].shape[0] if grids else 0)
     atlas = np.zeros((height, width, 4), dtype=np.uint32)

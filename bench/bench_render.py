@@ -87,10 +87,11 @@ def start_socket(sc, terrain, lod_pixels=0.0):
 def frame_columns(a, sc, terrain):
     """{altitude: {frame_s, base_s, ...}} for the frame and the baseline (the child-process mode)."""
     backend = CameraBackend(sc, terrain, **({"lod_pixels": a.lod_pixels} if a.lod_pixels else {}))
+    prepared = backend._prepared          # the baked levels, shared with the baseline
     r = backend.renderer
     base = CameraRenderer(terrain, backend.intrinsics, backend.shading, supersample=sc.sensors.camera.supersample,
                           shadows=sc.sensors.camera.shadows, lod_pixels=r.lod_pixels, gl=r.gl,
-                          fragment="trivial.frag")
+                          fragment="trivial.frag", prepared=prepared)
     out = {}
     for alt in a.alts:
         p, q = approach_pose(terrain, sc, sc.sensors.camera.mount, alt)
@@ -139,7 +140,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     cols, backend, base = frame_columns(a, sc, terrain)
     r = backend.renderer
-    print(f"camera renderer (EGL: {r.gl.renderer_name}): shading bake + upload {r.bake_s:.2f} s; "
+    print(f"camera (EGL: {r.gl.renderer_name}): shading bake {backend.bake_s:.2f} s, upload {r.bake_s:.2f} s; "
           f"{cam.width_px}x{cam.height_px}, supersample {cam.supersample}, lod {r.lod_pixels} px, shadows {cam.shadows}, "
           f"sun elevation {sc.illumination.sun_elevation_deg} deg, repeat {a.repeat}")
     daemon, clients = (None, None) if a.no_socket else start_socket(sc, terrain, a.lod_pixels)

@@ -45,7 +45,7 @@ from . import radiometry
 from .context import ThreadBoundContext
 from .bake import camera_layers, sun_visibility
 from .noise import AUTO_EXPOSURE_TARGET_FRACTION, DetectorModel, auto_exposure_s, expose, request_rng
-from .terrain_gpu import DEFAULT_TILE_CELLS, TerrainGPU, frustum_planes
+from .terrain_gpu import DEFAULT_TILE_CELLS, TerrainGPU, frustum_planes, prepare_levels
 
 # Triangle legs 2-4 output pixels (a triangle covers 2-8 px^2). llvmpipe pays per triangle on
 # one thread for set-up; at 2.83 px (1-4 px^2) a 1024^2 frame drew twice the triangles for no
@@ -283,17 +283,27 @@ class RenderStats:
 # The renderer (one GL context, one thread)
 
 
+def prepare_camera_levels(terrain, shading: OpticalShading, shadows: bool = True,
+                          tile_cells: int = DEFAULT_TILE_CELLS):
+    """The camera's levels ready for upload: shading baked (render/bake.py), prefiltered, packed."""
+    levels = list(terrain.levels)
+    vis = sun_visibility(levels, shading.to_sun) if shadows and shading.sun_up else [None] * len(levels)
+    return prepare_levels(terrain, tile_cells, layers=lambda i, lev: camera_layers(lev, shading, vis[i]))
+
+
 class CameraRenderer:
     """Terrain radiance images for one camera. Create and call on one thread (see context.py).
 
     ``shadows``: bake the sun's cast shadows (otherwise every facet facing the sun is lit).
     ``fragment``: the fragment shader (shaders/); "trivial.frag" is the benchmark's baseline.
+    ``prepared``: the levels from :func:`prepare_camera_levels` with the same terrain, shading,
+    shadows and tile_cells (made beforehand on any thread); otherwise they are made here.
     """
 
     def __init__(self, terrain, intrinsics: CameraIntrinsics, shading: OpticalShading, *, supersample: int = 1,
                  shadows: bool = True, lod_pixels: float = CAMERA_LOD_PIXELS,
                  tile_cells: int = DEFAULT_TILE_CELLS, gl: ThreadBoundContext | None = None,
-                 fragment: str = "camera.frag"):
+                 fragment: str = "camera.frag", prepared=None):
         if supersample < 1:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
         self.terrain = terrain
@@ -303,20 +313,18 @@ class CameraRenderer:
         self.shadows = bool(shadows)
         self.lod_pixels = float(lod_pixels)
         t0 = time.perf_counter()
-        levels = list(terrain.levels)
-        vis = sun_visibility(levels, shading.to_sun) if self.shadows and shading.sun_up else [None] * len(levels)
-        self._layers = lambda i, lev: camera_layers(lev, shading, vis[i])
+        if prepared is None:
+            prepared = prepare_camera_levels(terrain, shading, self.shadows, tile_cells)
         self._own_gl = gl is None               # a context handed in stays its owner's to release
         self.gl = gl or ThreadBoundContext()
         self.ctx = self.gl.ctx
         with self.ctx:
-            self._init_gl(tile_cells, fragment)
-        self._layers = None
+            self._init_gl(tile_cells, fragment, prepared)
         self.bake_s = time.perf_counter() - t0
 
-    def _init_gl(self, tile_cells: int, fragment: str) -> None:
+    def _init_gl(self, tile_cells: int, fragment: str, prepared) -> None:
         ctx, intrinsics = self.ctx, self.intrinsics
-        self.gpu = TerrainGPU(ctx, self.terrain, tile_cells, layers=self._layers)
+        self.gpu = TerrainGPU(ctx, self.terrain, tile_cells, prepared=prepared)
         vertex = "terrain.vert" if fragment == "trivial.frag" else "camera.vert"
         self.prog = make_program(ctx, vertex, fragment)
         rw, rh = intrinsics.width_px * self.supersample, intrinsics.height_px * self.supersample
@@ -402,6 +410,11 @@ class CameraBackend:
         self._lod_pixels = lod_pixels
         self._tile_cells = tile_cells
         self._renderer: CameraRenderer | None = None
+        # The shading bake needs no GL context: done here, when the server builds its backends,
+        # so that the first capture only uploads (the context belongs to the capture thread).
+        t0 = time.perf_counter()
+        self._prepared = prepare_camera_levels(terrain, self.shading, cam.shadows, tile_cells)
+        self.bake_s = time.perf_counter() - t0
 
     def model(self) -> dict[str, Any]:
         c, i, d = self.config, self.intrinsics, self.detector
@@ -439,7 +452,8 @@ class CameraBackend:
             c = self.config
             self._renderer = CameraRenderer(self.terrain, self.intrinsics, self.shading, supersample=c.supersample,
                                             shadows=c.shadows, lod_pixels=self._lod_pixels,
-                                            tile_cells=self._tile_cells)
+                                            tile_cells=self._tile_cells, prepared=self._prepared)
+            self._prepared = None      # uploaded: the GL copy is the one kept
         return self._renderer
 
     def render_radiance(self, position_m, attitude_wxyz) -> tuple[np.ndarray, RenderStats]:

@@ -354,17 +354,46 @@ def level_layers(level, aux=None) -> np.ndarray:
                      (t if aux is None else np.asarray(aux(t), np.float32))], -1)
 
 
-class TerrainGPU:
-    """All levels of a NestedTerrain uploaded into one GL context (see the module text).
+@dataclass(frozen=True)
+class PreparedLevel:
+    """One level ready for upload (numpy only): tiles, index buffer, packed atlas, stride offsets."""
+
+    tiles: LevelTiles
+    indices: np.ndarray
+    atlas: np.ndarray
+    offsets: np.ndarray
+
+
+def prepare_levels(terrain, tile_cells: int = DEFAULT_TILE_CELLS, aux=None, layers=None) -> list[PreparedLevel]:
+    """Everything :class:`TerrainGPU` uploads, computed without a GL context (any thread).
 
     ``aux``: optional function mapping temperature_K arrays to the fourth layer
     (the thermal camera passes emissivity * L_band(T)) before prefiltering.
     ``layers``: optional function (level index, level) -> (n, n, 8) float layers in
     :func:`pack_layers`' order (the optical camera's baked shading), used instead.
     """
+    levels = list(terrain.levels)
+    if not levels:
+        raise ValueError("terrain has no levels")
+    out = []
+    for i, (lev, hole) in enumerate(zip(levels, level_holes(levels))):
+        lt, idx = build_level_tiles(lev, hole, tile_cells)
+        lay = level_layers(lev, aux) if layers is None else layers(i, lev)
+        atlas, offsets = layer_atlas(lay, lt.max_stride_log2)
+        del lay
+        out.append(PreparedLevel(lt, idx, atlas, np.array(offsets + [(0, 0)] * (8 - len(offsets)), dtype=np.int32)))
+    return out
+
+
+class TerrainGPU:
+    """All levels of a NestedTerrain uploaded into one GL context (see the module text).
+
+    ``prepared``: the levels from :func:`prepare_levels` (computed beforehand, e.g. when the
+    sensor backend is built); otherwise they are prepared here with ``aux`` and ``layers``.
+    """
 
     def __init__(self, ctx: moderngl.Context, terrain, tile_cells: int = DEFAULT_TILE_CELLS, aux=None,
-                 layers=None):
+                 layers=None, prepared: list[PreparedLevel] | None = None):
         self.ctx = ctx
         levels = list(terrain.levels)
         if not levels:
@@ -376,12 +405,11 @@ class TerrainGPU:
         self._vaos: dict[tuple[int, int], moderngl.VertexArray] = {}
         self._indirect = None
         self._atlas_offsets = []
-        for i, (lev, hole) in enumerate(zip(levels, level_holes(levels))):
-            lt, idx = build_level_tiles(lev, hole, tile_cells)
-            lay = level_layers(lev, aux) if layers is None else layers(i, lev)
-            atlas, offsets = layer_atlas(lay, lt.max_stride_log2)
-            del lay
-            self._atlas_offsets.append(np.array(offsets + [(0, 0)] * (8 - len(offsets)), dtype=np.int32))
+        if prepared is None:
+            prepared = prepare_levels(terrain, tile_cells, aux, layers)
+        for pl in prepared:
+            lt, idx, atlas = pl.tiles, pl.indices, pl.atlas
+            self._atlas_offsets.append(pl.offsets)
             tex = ctx.texture((atlas.shape[1], atlas.shape[0]), 4, data=np.ascontiguousarray(atlas).tobytes(),
                               dtype="u4")
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)

@@ -13,7 +13,9 @@ repeat times (so that load from other processes falls on all alike):
   ratio: the median over repeats of frame_s / base_s, each pair run back to back (target <= 1.3);
 * capture_s: the backend's capture (frame, exposure, noise, quantisation);
 * socket_s: a capture request through the daemon's camera socket on loopback, reply decoded
-  (target <= 0.1 s).
+  (target <= 0.1 s);
+* frame_cpu_s, base_cpu_s: CPU seconds of all the process's threads (llvmpipe's included) per
+  frame, a cost that other processes' load does not inflate.
 
 Medians over --repeat, after one warm-up each. Then the thermal capture (backend and socket).
 --lp-threads re-runs the frame and baseline columns in child processes with LP_NUM_THREADS set
@@ -61,12 +63,15 @@ def interleaved_medians(fns: dict, repeat: int) -> dict:
     for fn in fns.values():
         fn()
     ts = {k: [] for k in fns}
+    cpu = {k: [] for k in fns}
     for _ in range(repeat):
         for k, fn in fns.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             fn()
             ts[k].append(time.perf_counter() - t0)
+            cpu[k].append(time.process_time() - c0)
     out = {k: statistics.median(v) for k, v in ts.items()}
+    out.update({k.replace("_s", "_cpu_s"): statistics.median(v) for k, v in cpu.items()})
     if "frame_s" in ts and "base_s" in ts:      # paired: a load spike hits one repeat's pair alike
         out["ratio"] = statistics.median(f / b for f, b in zip(ts["frame_s"], ts["base_s"]))
     return out
@@ -112,6 +117,7 @@ def main(argv=None):
     ap.add_argument("--altitudes", default="1000,300,100")
     ap.add_argument("--lod-pixels", type=float, default=0.0, help="camera triangle legs in output px "
                     "(default: the camera's)")
+    ap.add_argument("--thermal-supersample", type=int, default=0, help="default: the thermal camera's")
     ap.add_argument("--no-socket", action="store_true", help="skip the captures through the daemon's sockets")
     ap.add_argument("--lp-threads", default="", help="comma list of LP_NUM_THREADS values to compare")
     ap.add_argument("--json-frames", action="store_true", help=argparse.SUPPRESS)   # child-process mode
@@ -144,10 +150,10 @@ def main(argv=None):
           f"{cam.width_px}x{cam.height_px}, supersample {cam.supersample}, lod {r.lod_pixels} px, shadows {cam.shadows}, "
           f"sun elevation {sc.illumination.sun_elevation_deg} deg, repeat {a.repeat}")
     daemon, clients = (None, None) if a.no_socket else start_socket(sc, terrain, a.lod_pixels)
-    th = ThermalBackend(sc, terrain)
+    th = ThermalBackend(sc, terrain, **({"supersample": a.thermal_supersample} if a.thermal_supersample else {}))
     try:
         print(f"{'alt_m':>6} {'frame_s':>8} {'base_s':>8} {'ratio':>6} {'capture_s':>9} {'socket_s':>8} "
-              f"{'triangles':>9}")
+              f"{'triangles':>9} {'frame_cpu_s':>11} {'base_cpu_s':>10}")
         rid = [0]
 
         def sock(sensor, p, q):
@@ -165,7 +171,7 @@ def main(argv=None):
             ratios.append(c["ratio"])
             socks.append(med.get("socket_s", float("nan")))
             print(f"{alt:6.0f} {c['frame_s']:8.3f} {c['base_s']:8.3f} {ratios[-1]:6.2f} {med['capture_s']:9.3f} "
-                  f"{socks[-1]:8.3f} {c['triangles']:9d}")
+                  f"{socks[-1]:8.3f} {c['triangles']:9d} {c['frame_cpu_s']:11.3f} {c['base_cpu_s']:10.3f}")
         print(f"camera: ratio to the trivial-shader baseline, worst altitude {max(ratios):.2f} (target <= 1.3); "
               f"socket capture, worst altitude median {max(socks):.3f} s (target <= 0.1 s)")
         m = sc.sensors.thermal.mount

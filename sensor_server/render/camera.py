@@ -119,12 +119,23 @@ def gl_rows_to_image(gl_rows: np.ndarray) -> np.ndarray:
 
 
 def box_downsample(image: np.ndarray, factor: int) -> np.ndarray:
-    """Mean over factor x factor blocks (supersampling); float32 out."""
+    """Mean over factor x factor blocks (supersampling); float32 out.
+
+    Summed in float32, one strided plane at a time: a few terms of like magnitude lose nothing
+    a float32 image keeps, at a tenth of the cost of a float64 reduction.
+    """
     k = int(factor)
+    img = np.asarray(image, dtype=np.float32)
     if k == 1:
-        return np.asarray(image, dtype=np.float32)
-    h, w = image.shape[0] // k, image.shape[1] // k
-    return image[: h * k, : w * k].reshape(h, k, w, k).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
+        return img
+    h, w = img.shape[0] // k, img.shape[1] // k
+    img = img[: h * k, : w * k]
+    acc = np.zeros((h, w), np.float32)
+    for i in range(k):
+        for j in range(k):
+            acc += img[i::k, j::k]
+    acc *= np.float32(1.0 / (k * k))
+    return acc
 
 
 def mat_bytes(M: np.ndarray) -> bytes:

@@ -34,7 +34,10 @@ from .context import ThreadBoundContext
 from .noise import add_netd_noise, request_rng
 from .terrain_gpu import DEFAULT_TILE_CELLS, TerrainGPU
 
-THERMAL_SUPERSAMPLE = 4      # [P] 4 x 4 sub-pixel radiance samples
+# [P] 2 x 2 sub-pixel radiance samples: triangles span ~4 output pixels and carry box-averaged
+# vertex radiance, interpolated linearly, so four samples give a pixel's mean radiance but at
+# silhouettes (the sub-pixel stripe test renders at 16 x to check the mixing itself).
+THERMAL_SUPERSAMPLE = 2
 UNIT_RADIANCE = "W m-2 sr-1"
 UNIT_TEMPERATURE = "K"
 

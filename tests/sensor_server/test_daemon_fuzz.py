@@ -127,10 +127,15 @@ def test_fuzz_2000_frames_then_server_still_correct():
             r.close()
             stats["connections"] += 1
             if not greet:
-                # before a hello only a hello is read: the first frame ends the connection
+                # before a hello only a hello is read: a malformed hello gets its (recoverable) error
+                # and the server waits for another; the first frame of any other op ends the connection
                 codes = [decode_payload(p)["code"] for p in replies]
-                assert len(replies) == 1 and codes[0] in (E.HELLO_REQUIRED, E.DECODE_ERROR, E.FRAME_TOO_LARGE), codes
-                stats["fatal"] += 1
+                assert codes, "no answer before the hello"
+                *before, final = codes
+                malformed_hello = (E.BAD_FIELD, E.UNSUPPORTED_VERSION)
+                assert all(c in malformed_hello for c in before), codes
+                assert final in (E.HELLO_REQUIRED, E.DECODE_ERROR, E.FRAME_TOO_LARGE) + malformed_hello, codes
+                stats["fatal"] += final in E.FATAL_CODES
                 return
             # one reply per frame of the body, none of them fatal; then at least one for a tail
             assert len(replies) >= len(frames) + (last is not None)

@@ -163,20 +163,27 @@ def shader_source(name: str, defines: dict[str, int] | None = None) -> str:
 
 
 class ProgramPair:
-    """One terrain shader compiled twice: without (plain) and with (hole) the finer-level cut-out.
+    """One terrain shader compiled without (plain) and with (hole) the finer-level cut-out, and,
+    for a fragment shader that has one (``//#has USE_DETAIL``), with its per-fragment detail.
 
     Only tiles straddling a finer level's square need the per-fragment discard;
     every other tile uses the plain program, which keeps early depth rejection.
+    The detail program (hole test included) draws the tiles whose grid is coarser than
+    the pixels (terrain_gpu.TileSelection.coarse_grid); without one, the hole program does.
     """
 
     def __init__(self, ctx: moderngl.Context, vertex: str, fragment: str):
         self.plain = ctx.program(vertex_shader=shader_source(vertex),
-                                 fragment_shader=shader_source(fragment, {"USE_HOLE": 0}))
+                                 fragment_shader=shader_source(fragment, {"USE_HOLE": 0, "USE_DETAIL": 0}))
         self.hole = ctx.program(vertex_shader=shader_source(vertex),
-                                fragment_shader=shader_source(fragment, {"USE_HOLE": 1}))
+                                fragment_shader=shader_source(fragment, {"USE_HOLE": 1, "USE_DETAIL": 0}))
+        self.detail = self.hole
+        if "//#has USE_DETAIL" in shader_source(fragment):
+            self.detail = ctx.program(vertex_shader=shader_source(vertex),
+                                      fragment_shader=shader_source(fragment, {"USE_HOLE": 1, "USE_DETAIL": 1}))
 
     def __iter__(self):
-        return iter((self.plain, self.hole))
+        return iter((self.plain, self.hole) if self.detail is self.hole else (self.plain, self.hole, self.detail))
 
     def __contains__(self, name: str) -> bool:
         return name in self.plain or name in self.hole
@@ -351,7 +358,10 @@ class CameraRenderer:
                             ("u_E_fill", s.fill_light_fraction * s.solar_irradiance_W_per_m2),
                             ("u_ll_weight", s.lunar_lambert_weight), ("u_spec_k", s.ice_specular_weight),
                             ("u_spec_p", s.ice_specular_exponent), ("u_lamp_I", s.lamp_intensity_W_per_sr),
-                            ("u_lamp_cos_half", math.cos(math.radians(s.illuminator_beam_deg) / 2.0))]:
+                            ("u_lamp_cos_half", math.cos(math.radians(s.illuminator_beam_deg) / 2.0)),
+                            ("u_detail", 1.0 if s.detail else 0.0), ("u_detail_slope", s.detail_slope),
+                            ("u_detail_albedo", s.detail_albedo), ("u_detail_wavelength_m", s.detail_wavelength_m),
+                            ("u_detail_octaves", s.detail_octaves), ("u_seed", s.seed & 0xFFFFFFFF)]:
             p.set(name, value)
 
     def render_radiance(self, T_scene_optical: np.ndarray, clearance_m: float) -> tuple[np.ndarray, RenderStats]:

@@ -219,10 +219,12 @@ def lod_stride_log2(distance_m: np.ndarray, spacing_m: float, rad_per_px: float,
 
 @dataclass(frozen=True)
 class TileSelection:
-    """Per level: selected tile ids and their log2 strides."""
+    """Per level: selected tile ids, their log2 strides, and (optional) which of them the grid
+    cannot resolve: full-resolution tiles whose triangles still span more than lod_pixels."""
 
     tiles: tuple[np.ndarray, ...]
     stride_log2: tuple[np.ndarray, ...]
+    coarse_grid: tuple[np.ndarray, ...] | None = None
 
     def triangles(self, levels: list[LevelTiles]) -> int:
         return int(sum(lt.tris_per_stride[s].sum() for lt, s in zip(levels, self.stride_log2)))
@@ -230,11 +232,13 @@ class TileSelection:
 
 def select_tiles(levels: list[LevelTiles], planes: np.ndarray, eye_m: np.ndarray, rad_per_px: float,
                  lod_pixels: float) -> TileSelection:
-    tiles, strides = [], []
+    tiles, strides, coarse = [], [], []
     for lt in levels:
         ids = np.nonzero(lt.drawable)[0]
         box = lt.aabb_m[ids]
-        sl = lod_stride_log2(aabb_distance_m(box, eye_m), lt.spacing_m, rad_per_px, lod_pixels, lt.max_stride_log2)
+        dist = aabb_distance_m(box, eye_m)
+        sl = lod_stride_log2(dist, lt.spacing_m, rad_per_px, lod_pixels, lt.max_stride_log2)
+        under = lod_pixels * dist * rad_per_px < lt.spacing_m
         # Cull with the box grown by the skirt the chosen stride hangs below the tile.
         box = box.copy()
         box[:, 4] -= SKIRT_DROP_PER_STRIDE * lt.spacing_m * (1 << sl)
@@ -243,7 +247,8 @@ def select_tiles(levels: list[LevelTiles], planes: np.ndarray, eye_m: np.ndarray
         order = np.argsort(aabb_distance_m(lt.aabb_m[ids[keep]], eye_m), kind="stable")
         tiles.append(ids[keep][order])
         strides.append(sl[keep][order])
-    return TileSelection(tuple(tiles), tuple(strides))
+        coarse.append(under[keep][order])
+    return TileSelection(tuple(tiles), tuple(strides), tuple(coarse))
 
 
 def indirect_commands(lt: LevelTiles, ids: np.ndarray, stride_log2: np.ndarray) -> np.ndarray:
@@ -425,7 +430,8 @@ class TerrainGPU:
         """Draw the selected tiles, finest level first, with a camera.ProgramPair; returns the triangle count.
 
         Tiles that straddle the finer level's square use ``programs.hole`` (per-fragment
-        discard), all others ``programs.plain``.
+        discard), tiles the grid cannot resolve (``selection.coarse_grid``) ``programs.detail``
+        (hole test and per-fragment detail), all others ``programs.plain``.
         """
         triangles = 0
         for i in reversed(range(len(self.tiles))):
@@ -435,7 +441,9 @@ class TerrainGPU:
             hx0, hx1, hy0, hy1 = lt.hole_m
             b = lt.aabb_m[ids]
             straddle = (b[:, 0] < hx1) & (b[:, 1] > hx0) & (b[:, 2] < hy1) & (b[:, 3] > hy0)
-            for program, sub in ((programs.plain, ~straddle), (programs.hole, straddle)):
+            fine = (np.zeros(ids.size, bool) if selection.coarse_grid is None else selection.coarse_grid[i])
+            for program, sub in ((programs.plain, ~straddle & ~fine), (programs.hole, straddle & ~fine),
+                                 (programs.detail, fine)):
                 if sub.any():
                     triangles += self._draw_level(program, i, ids[sub], sl[sub], texture_unit)
         return triangles

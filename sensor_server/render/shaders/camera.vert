@@ -26,6 +26,8 @@ uniform float u_lamp_cos_half;   // cos of the beam half angle
 
 out vec3 v_rel;                  // scene frame minus u_shift, metres
 out float v_radiance;
+out float v_sun;                 // the sun's part of v_radiance (the detail program's bump scales it)
+out float v_ice;
 
 const float PI = 3.14159265358979;
 
@@ -64,6 +66,8 @@ void main() {
         float ll = u_ll_weight * 2.0 * sun.x / (sun.y + mu) + (1.0 - u_ll_weight) * sun.x;
         Lr += u_E_sun * (albedo / PI * ll + ice * specular_lobe(n, u_to_sun, v) * sun.x);
     }
+    v_sun = Lr;
+    v_ice = ice;
     Lr += u_E_fill * albedo / PI * 0.5 * (1.0 + n.z);
     if (u_lamp_I > 0.0) {
         vec3 d = u_lamp_rel - v_rel;

@@ -351,3 +351,37 @@ def test_shading_ranks_with_the_cosine_of_incidence_on_hills():
     print("rank correlation radiance vs cos(incidence):", rho)
     assert ok.mean() > 0.99 and cos_i.std() > 0.1
     assert rho > 0.95, rho
+
+
+def test_sub_grid_detail_textures_tiles_coarser_than_the_pixels(flat):
+    """3 m above the 0.25 m grid a pixel spans 6 mm: only the per-fragment detail (the detail
+    program, on the tiles select_tiles flags) gives texture there. (The 2 m patch in view sees
+    one local value of the baked octaves, so its mean is no test of the detail's mean: that is
+    test_detail_adds_texture_but_keeps_the_mean's, at 30 m.)"""
+    intr = CameraIntrinsics.from_fov(64, 64, 40.0)
+    s = sun(90.0, 30.0)
+    T = pose(NADIR, [0.0, 0.0, 3.0])
+    out = {}
+    for detail in (False, True):
+        r = CameraRenderer(flat, intr, OpticalShading(tuple(s), 14.9, 0.01, detail=detail, seed=5), shadows=False)
+        out[detail], _ = r.render_radiance(T, 3.0)
+        from scenes.frames import gl_view_matrix
+        from sensor_server.render.camera import gl_projection_matrix
+        from sensor_server.render.terrain_gpu import frustum_planes
+        planes = frustum_planes(gl_projection_matrix(intr, 0.1, 100.0) @ gl_view_matrix(T))
+        sel = r.gpu.select(planes, T[:3, 3], 1.0 / intr.fx_px, r.lod_pixels)
+        fine = sel.coarse_grid[-1]
+        assert fine.size and fine.all()                              # every fine-level tile in view
+        far = r.gpu.select(planes, T[:3, 3] + [0, 0, 500.0], 1.0 / intr.fx_px, r.lod_pixels)
+        assert not any(c.any() for c in far.coarse_grid)
+        r.release()
+    # Texture at the pixels' scale: what a 1-pixel Gaussian does not keep. The baked octaves are
+    # interpolated over 40-pixel triangles there and leave about 0.012 (their creases at the
+    # triangle edges); the sub-grid octaves 0.067.
+    from scipy.ndimage import gaussian_filter
+
+    def fine_texture(img):
+        return float(np.std(img - gaussian_filter(img, 1.0)) / img.mean())
+
+    print("pixel-scale texture without / with detail:", fine_texture(out[False]), fine_texture(out[True]))
+    assert fine_texture(out[True]) > 0.04

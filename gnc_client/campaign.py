@@ -130,8 +130,9 @@ def execute_run(scene_path: str, run_index: int, seed: int, out_dir: str, server
             raise ValueError(f"the scene {scene_path} on this worker has SHA-256 {found}, the campaign's is "
                              f"{scene_sha256}")
         token = read_token_file(token_file) if token_file else None
+        # no run.mcap per campaign run: a default-scene landing's camera alone makes a large log
         summary = run_landing(scene_path, seed=seed, out_dir=run_dir, server=server, progress=False, report=False,
-                              scene_label=scene_label, token=token)
+                              scene_label=scene_label, token=token, mcap=False)
         record = dict(summary)
     except BaseException as exc:  # a crashed run is data, not the end of the campaign
         record = {

@@ -33,6 +33,16 @@ def _seed(text: str) -> int:
     return v
 
 
+def _port(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--live must be a port number in [0, 65535], got {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"--live must be a port number in [0, 65535], got {text!r}")
+    return v
+
+
 def _terminate_cleanly() -> None:
     """SIGTERM unwinds like Ctrl-C, so the embedded server is stopped and files are closed."""
     import signal
@@ -54,6 +64,9 @@ def main_land(argv: list[str]) -> int:
     p.add_argument("--target", type=_target, help="nominal target X,Y in the scene frame [m]")
     p.add_argument("--realtime", action="store_true", help="pace the loop to the wall clock (HIL)")
     p.add_argument("--no-report", action="store_true", help="skip plots, video and report.html")
+    p.add_argument("--no-mcap", action="store_true", help="do not write run.mcap (the Foxglove log)")
+    p.add_argument("--live", type=_port, metavar="PORT",
+                   help="serve the Foxglove channels on ws://127.0.0.1:PORT while the landing flies (0: a free port)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     from scenes.schema import load_scene
@@ -71,7 +84,8 @@ def main_land(argv: list[str]) -> int:
 
     _terminate_cleanly()
     summary = run_landing(scene.source_path, seed=seed, out_dir=out, server=a.server, target_xy_m=a.target,
-                          realtime=a.realtime, progress=not a.quiet, report=not a.no_report, token=token)
+                          realtime=a.realtime, progress=not a.quiet, report=not a.no_report, token=token,
+                          mcap=not a.no_mcap, live_port=a.live)
     keys = ("landed", "success", "landing_error_m", "touchdown_on_hazard", "fuel_used_kg",
             "nav_position_error_at_touchdown_m", "retargets", "sim_time_s", "wall_time_s", "failure_reason")
     print(json.dumps({k: summary.get(k) for k in keys}, default=str))

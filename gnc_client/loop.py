@@ -345,6 +345,7 @@ class LandingSimulation:
             return False
         ref = ReferenceTrajectory.from_guidance(result, st.t_s, target_scene_m=gate)
         self.controller.set_reference(ref, target_m=st.target_m)
+        self.recorder.plan(st.t_s, ref.position_m)
         st.plan_t0_s, st.plan_tf_s, st.last_plan_t_s = st.t_s, result.tf_s, st.t_s
         st.replans += 1
         return True
@@ -372,6 +373,7 @@ class LandingSimulation:
                 self.nav.frame(name, st.t_s, None)
                 continue
             st.latest_frames[name] = (st.t_s, frame, self.nav.estimate())
+            self.recorder.sensor_frame(name, st.t_s, frame, self.link.models.get(name))
             with _Timer(st, f"navigation.{name}"):
                 self.nav.frame(name, st.t_s, frame)
             if name == "lidar" and frame.points_m is not None and len(frame.points_m):
@@ -768,6 +770,9 @@ class LandingSimulation:
             "sigma_vx_m_per_s": sig_v[0], "sigma_vy_m_per_s": sig_v[1], "sigma_vz_m_per_s": sig_v[2],
             "altitude_m": self._true_altitude(), "target_x_m": st.target_m[0], "target_y_m": st.target_m[1],
             "target_z_m": st.target_m[2], "site_shift_x_m": st.site_shift_m[0], "site_shift_y_m": st.site_shift_m[1],
+            # not trajectory.csv columns: the estimated attitude, for the Foxglove log's poses
+            "est_qw": est.attitude_wxyz[0], "est_qx": est.attitude_wxyz[1], "est_qy": est.attitude_wxyz[2],
+            "est_qz": est.attitude_wxyz[3],
             "nees": nees, "landmarks": len(est.landmark_ids),
             "att_err_x_rad": att_err[0], "att_err_y_rad": att_err[1], "att_err_z_rad": att_err[2],
             "sigma_att_x_rad": sig_a[0], "sigma_att_y_rad": sig_a[1], "sigma_att_z_rad": sig_a[2],
@@ -861,11 +866,14 @@ def versions() -> dict:
 
 def run_landing(scene_path: str | Path | None = None, seed: int | None = None, out_dir: str | Path | None = None,
                 server: str | None = None, target_xy_m=None, realtime: bool = False, progress: bool = True,
-                report: bool = True, token: str | None = None, scene_label: str | None = None) -> dict:
+                report: bool = True, token: str | None = None, scene_label: str | None = None,
+                mcap: bool = True, live_port: int | None = None) -> dict:
     """Fly one landing end to end and write its run directory; returns the summary.
 
     ``scene_label`` names the scene in the records when the path loaded is not the one the user gave
-    (a campaign hands its workers a resolved path).
+    (a campaign hands its workers a resolved path). ``mcap``: write ``run.mcap`` (Foxglove's
+    schemas; needs ``out_dir``); ``live_port``: serve the same channels over Foxglove's WebSocket
+    protocol on 127.0.0.1 while the landing flies (0: a free port).
     """
     scene = load_scene(scene_path)
     if scene_label is not None:
@@ -873,7 +881,17 @@ def run_landing(scene_path: str | Path | None = None, seed: int | None = None, o
     if seed is not None:
         scene = replace_seed(scene, seed)
     out = Path(out_dir) if out_dir is not None else None
-    recorder = RunRecorder(out, keep_frames=report)
+    fox = None
+    if (mcap and out is not None) or live_port is not None:
+        from .report.foxglove_log import MCAP_NAME, FoxgloveLog
+
+        if out is not None:
+            out.mkdir(parents=True, exist_ok=True)
+        fox = FoxgloveLog(out / MCAP_NAME if (mcap and out is not None) else None, live_port=live_port)
+        if fox.live_port is not None:
+            print(f"foxglove live: ws://127.0.0.1:{fox.live_port}", file=sys.stderr, flush=True)
+    recorder = RunRecorder(out, keep_frames=report, foxglove=fox,
+                           T_body_sensor=Mounts.from_scene(scene).T_body_sensor)
     if out is not None:
         # The exact scene text beside the records, so the run directory is read on its own.
         (out / "scene.toml").write_bytes(Path(scene.source_path).read_bytes())

@@ -91,7 +91,11 @@ def to_jsonable(o: Any):
 class RunRecorder:
     """Writes the run directory incrementally, on a writer thread. ``out_dir=None`` records nothing."""
 
-    def __init__(self, out_dir: str | Path | None, keep_frames: bool = True, video_fps: float = 8.0):
+    def __init__(self, out_dir: str | Path | None, keep_frames: bool = True, video_fps: float = 8.0,
+                 foxglove=None, T_body_sensor: dict | None = None):
+        # foxglove: a gnc_client.report.foxglove_log.FoxgloveLog fed the same records (run.mcap, live)
+        self.foxglove = foxglove
+        self.T_body_sensor = dict(T_body_sensor or {})
         self.out_dir = Path(out_dir) if out_dir else None
         self.keep_frames = keep_frames and self.out_dir is not None
         self.video_fps = video_fps
@@ -113,6 +117,7 @@ class RunRecorder:
             self._writer = csv.writer(self._csv_file)
             self._writer.writerow(TRAJECTORY_COLUMNS)
             self._events = open(self.out_dir / "events.jsonl", "w", encoding="utf-8")
+        if self.out_dir is not None or self.foxglove is not None:
             self._queue = queue.Queue(maxsize=QUEUE_MAX)
             self._thread = threading.Thread(target=self._run, name="ts-recorder", daemon=True)
             self._thread.start()
@@ -149,7 +154,8 @@ class RunRecorder:
         done = threading.Event()
 
         def mark():
-            self._csv_file.flush()
+            if self._csv_file is not None:
+                self._csv_file.flush()
             done.set()
 
         self._submit(mark)
@@ -169,14 +175,43 @@ class RunRecorder:
 
     # -- streams ---------------------------------------------------------------------
     def row(self, values: dict) -> None:
+        """One trajectory row; with a Foxglove log the poses (``est_q*`` keys give the estimated
+        attitude) and the navigation's sigmas too."""
+        if self.foxglove is not None:
+            self._submit(self._foxglove_row, dict(values))
         if self._writer is None:
             return
         self._submit(self._write_row, dict(values))
+
+    def _foxglove_row(self, v: dict) -> None:
+        t = v["t_s"]
+        truth_p = (v["x_m"], v["y_m"], v["z_m"])
+        est_p = (v["est_x_m"], v["est_y_m"], v["est_z_m"])
+        est_q = tuple(v.get(k, 0.0) for k in ("est_qw", "est_qx", "est_qy", "est_qz"))
+        self.foxglove.poses(t, truth_p, (v["qw"], v["qx"], v["qy"], v["qz"]), est_p, est_q, self.T_body_sensor)
+        self.foxglove.navigation(t, v)
+
+    def sensor_frame(self, sensor: str, t_s: float, frame, model: dict | None) -> None:
+        """Every navigation frame, for the Foxglove log (the run directory keeps samples only)."""
+        if self.foxglove is None:
+            return
+        if sensor == "lidar":
+            if frame.points_m is not None:
+                self._submit(self.foxglove.points, t_s, frame.points_m)
+        elif frame.image is not None and model is not None:
+            self._submit(self.foxglove.image, sensor, t_s, frame.image, dict(model))
+
+    def plan(self, t_s: float, positions_scene_m) -> None:
+        """A G-FOLD plan's positions in the scene frame, for the Foxglove log."""
+        if self.foxglove is not None:
+            self._submit(self.foxglove.plan, t_s, np.array(positions_scene_m, dtype=float, copy=True))
 
     def _write_row(self, values: dict) -> None:
         self._writer.writerow([_fmt(values.get(c)) for c in TRAJECTORY_COLUMNS])
 
     def event(self, record: dict) -> None:
+        if self.foxglove is not None:
+            self._submit(self.foxglove.event, to_jsonable(record))
         if self._events is None:
             return
         self._submit(self._write_event, to_jsonable(record))
@@ -187,6 +222,9 @@ class RunRecorder:
 
     # -- artefacts -------------------------------------------------------------------
     def hazard_maps(self, arrays: dict) -> None:
+        if self.foxglove is not None and arrays.get("safety") is not None:
+            self._submit(self.foxglove.hazard, float(np.asarray(arrays["t_s"])), np.array(arrays["safety"], copy=True),
+                         tuple(np.asarray(arrays["origin_m"], dtype=float)), float(np.asarray(arrays["cell_m"])))
         if self.out_dir is None:
             return
         path = self.out_dir / "hazard" / f"hda_{self.hda_count:03d}.npz"
@@ -269,6 +307,9 @@ class RunRecorder:
         if self._video is not None:
             self._video.release()
             self._video = None
+        if self.foxglove is not None:
+            self.foxglove.close()
+            self.foxglove = None
         if self._error is not None:
             err, self._error = self._error, None
             raise RuntimeError(f"run recorder: writing {self.out_dir} failed: {err}") from err

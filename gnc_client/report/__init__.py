@@ -119,7 +119,9 @@ def _media(run_dir: Path, data: RunData, strict: bool) -> dict:
     rel = lambda p: p.relative_to(run_dir).as_posix() if p is not None else None  # noqa: E731
     if m.gif is None:
         data.notes.append(f"descent video: {m.note}")
-    return {"gif": rel(m.gif), "mp4": rel(m.mp4), "poster": rel(m.poster), "note": m.note}
+    mcap = run_dir / "run.mcap"
+    return {"gif": rel(m.gif), "mp4": rel(m.mp4), "poster": rel(m.poster), "note": m.note,
+            "mcap": mcap.name if mcap.is_file() else None}
 
 
 # ------------------------------------------------------------------------------------------

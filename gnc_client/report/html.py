@@ -176,6 +176,9 @@ def render(*, title: str, outcome: str, outcome_text: str, notes: list[str], cri
     body = [f"<h1>{esc(title)}</h1>",
             f'<p><span class="badge {esc(outcome)}">{esc(outcome.upper() if outcome != "unknown" else "NO RESULT")}'
             f"</span> {esc(outcome_text)}</p>"]
+    if media.get("mcap"):
+        body.append(f'<p>Every frame, pose, plan, hazard map and event of the run: <a href="{esc(media["mcap"])}">'
+                    f"{esc(media['mcap'])}</a> (MCAP with Foxglove schemas: open it in the Foxglove app).</p>")
     if notes:
         body.append('<div class="missing"><b>Missing or damaged in this run directory:</b><ul class="notes">'
                     + "".join(f"<li>{esc(n)}</li>" for n in notes) + "</ul></div>")

@@ -1,4 +1,4 @@
-"""Messages of the vehicle socket (SPEC.md section 10): flight software <-> the plant.
+"""Messages of the vehicle socket (SPEC.md section 11): flight software <-> the plant.
 
 The same framing, hello, token and error rules as the sensor sockets; these ops instead:
 
@@ -30,6 +30,20 @@ SEED_MAX = 2**63 - 1
 
 def _optional_vec(op: str, name: str, v: Any, n: int):
     return None if v is None else check_vec(op, name, v, n)
+
+
+def _check_actuator_command(msg) -> None:
+    """id, thrust_N >= 0, and at most one of attitude_wxyz (unit) and body_rate_rad_per_s."""
+    op = msg.op
+    _set(msg, "id", check_int(op, "id", msg.id))
+    _set(msg, "thrust_N", check_float(op, "thrust_N", msg.thrust_N))
+    if msg.thrust_N < 0:
+        raise _bad(op, "thrust_N", "must be >= 0", msg.thrust_N)
+    if msg.attitude_wxyz is not None and msg.body_rate_rad_per_s is not None:
+        raise _bad(op, "attitude_wxyz", "give attitude_wxyz or body_rate_rad_per_s, not both", "both")
+    if msg.attitude_wxyz is not None:
+        _set(msg, "attitude_wxyz", check_quaternion(op, "attitude_wxyz", msg.attitude_wxyz))
+    _set(msg, "body_rate_rad_per_s", _optional_vec(op, "body_rate_rad_per_s", msg.body_rate_rad_per_s, 3))
 
 
 # ---------------------------------------------------------------- requests
@@ -66,18 +80,9 @@ class CommandRequest(Message):
     t_s: float | None = None
 
     def __post_init__(self):
-        op = self.op
-        _set(self, "id", check_int(op, "id", self.id))
-        _set(self, "thrust_N", check_float(op, "thrust_N", self.thrust_N))
-        if self.thrust_N < 0:
-            raise _bad(op, "thrust_N", "must be >= 0", self.thrust_N)
-        if self.attitude_wxyz is not None and self.body_rate_rad_per_s is not None:
-            raise _bad(op, "attitude_wxyz", "give attitude_wxyz or body_rate_rad_per_s, not both", "both")
-        if self.attitude_wxyz is not None:
-            _set(self, "attitude_wxyz", check_quaternion(op, "attitude_wxyz", self.attitude_wxyz))
-        _set(self, "body_rate_rad_per_s", _optional_vec(op, "body_rate_rad_per_s", self.body_rate_rad_per_s, 3))
+        _check_actuator_command(self)
         if self.t_s is not None:
-            _set(self, "t_s", check_float(op, "t_s", self.t_s))
+            _set(self, "t_s", check_float(self.op, "t_s", self.t_s))
 
 
 @dataclass(frozen=True)
@@ -92,17 +97,8 @@ class StepRequest(Message):
     body_rate_rad_per_s: tuple[float, float, float] | None = None
 
     def __post_init__(self):
-        op = self.op
-        _set(self, "id", check_int(op, "id", self.id))
-        _set(self, "thrust_N", check_float(op, "thrust_N", self.thrust_N))
-        if self.thrust_N < 0:
-            raise _bad(op, "thrust_N", "must be >= 0", self.thrust_N)
-        _set(self, "duration_s", check_float(op, "duration_s", self.duration_s, positive=True))
-        if self.attitude_wxyz is not None and self.body_rate_rad_per_s is not None:
-            raise _bad(op, "attitude_wxyz", "give attitude_wxyz or body_rate_rad_per_s, not both", "both")
-        if self.attitude_wxyz is not None:
-            _set(self, "attitude_wxyz", check_quaternion(op, "attitude_wxyz", self.attitude_wxyz))
-        _set(self, "body_rate_rad_per_s", _optional_vec(op, "body_rate_rad_per_s", self.body_rate_rad_per_s, 3))
+        _check_actuator_command(self)
+        _set(self, "duration_s", check_float(self.op, "duration_s", self.duration_s, positive=True))
 
 
 @dataclass(frozen=True)
@@ -141,7 +137,7 @@ class ScoreRequest(Message):
 # ---------------------------------------------------------------- replies
 @dataclass(frozen=True)
 class ResetReply(Message):
-    """t_s, seed, and in ``fields``: handover, nominal_target_m, frames (SPEC.md 10.3)."""
+    """t_s, seed, and in ``fields``: handover, nominal_target_m, frames (SPEC.md 11.3)."""
 
     op: ClassVar[str] = "reset"
     _extras_field: ClassVar[str | None] = "fields"
@@ -167,7 +163,7 @@ class ResetReply(Message):
 
 @dataclass(frozen=True)
 class StepReply(Message):
-    """The measurements that fell due during the step (SPEC.md 10.4); arrays as float64 bins."""
+    """The measurements that fell due during the step (SPEC.md 11.4); arrays as float64 bins."""
 
     op: ClassVar[str] = "step"
     _extras_field: ClassVar[str | None] = "fields"

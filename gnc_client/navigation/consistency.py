@@ -7,9 +7,10 @@ the NIS of its recent measurements (those the gate rejected too: a filter that i
 wrong rejects exactly the measurements that would show it) and tests their sum against the
 ``probability`` quantile. A sum above it means the filter's covariance is too small for what
 that sensor sees: the monitor then returns a :class:`Detection` with the covariance to add,
-the second moment of the window's innovations on the state block the sensor observes (so the
-inflation lies along the offending direction and is as large as the disagreement), and starts
-the sensor's window afresh. The navigator applies it at once, in flight, and logs an event.
+the window's mean excess of the innovations' second moment over their stated covariance
+(``mean(nu nu^T - S)``, its positive part) on the state block the sensor observes: the inflation
+lies along the offending direction only and is as large as the disagreement beyond what the
+filter already allowed. Then the sensor's window starts afresh. The navigator applies it at once, in flight, and logs an event.
 """
 from __future__ import annotations
 
@@ -78,20 +79,23 @@ class ConsistencyMonitor:
         else:
             self._windows.pop(sensor, None)
 
-    def add(self, sensor: str, t_s: float, nis: float, dof: int, block: str, offset) -> Detection | None:
-        """One measurement's NIS (``dof`` dimensions) and its innovation as an offset of ``block``
-        (3-vector in the scene frame). Returns the detection when the window fails its test."""
+    def add(self, sensor: str, t_s: float, nis: float, dof: int, block: str, offset,
+            covariance=None) -> Detection | None:
+        """One measurement's NIS (``dof`` dimensions), its innovation as an offset of ``block``
+        (3-vector in the scene frame) and that offset's stated covariance (3x3, same frame; None:
+        zero). Returns the detection when the window fails its test."""
         nis = float(nis)
         if not (math.isfinite(nis) and nis >= 0.0 and dof >= 1):
             return None
         off = np.asarray(offset, float).reshape(3)
-        if not np.all(np.isfinite(off)):
+        S = np.zeros((3, 3)) if covariance is None else np.asarray(covariance, float).reshape(3, 3)
+        if not (np.all(np.isfinite(off)) and np.all(np.isfinite(S))):
             return None
         cfg = self.config
         win = self._windows.setdefault(sensor, deque(maxlen=cfg.max_count))
         if win and win[0][3] != block:
             win.clear()
-        win.append((float(t_s), nis, int(dof), block, off))
+        win.append((float(t_s), nis, int(dof), block, off, S))
         while win and win[0][0] < t_s - cfg.window_s:
             win.popleft()
         if len(win) < cfg.min_count:
@@ -101,8 +105,27 @@ class ConsistencyMonitor:
         bound = float(chi2.ppf(cfg.probability, dof_sum))
         if total <= bound:
             return None
-        offs = np.array([e[4] for e in win])
-        det = Detection(sensor, float(t_s), total, bound, len(win), dof_sum, block, offs.T @ offs / len(offs))
+        det = Detection(sensor, float(t_s), total, bound, len(win), dof_sum, block,
+                        _excess([e[4] for e in win], [e[5] for e in win], cfg.probability))
         win.clear()
         self.detections.append(det)
         return det
+
+
+def _excess(offsets, covariances, probability: float) -> np.ndarray:
+    """The excess of the window's mean square innovation over the mean stated covariance ``S``,
+    along each principal axis of ``S`` where it is significant: there the mean square over ``S``'s
+    variance exceeds the ``probability`` quantile of chi^2_n / n (n measurements). Per axis, so the
+    chance scatter of a few samples along an axis the sensor knows poorly (or its chance
+    correlation with a real bias on another axis) inflates nothing."""
+    nu = np.asarray(offsets, float)
+    n = len(nu)
+    S = np.mean(np.asarray(covariances, float), axis=0)
+    lam, U = np.linalg.eigh(0.5 * (S + S.T))
+    proj = nu @ U
+    ms = np.mean(proj**2, axis=0)
+    threshold = float(chi2.ppf(probability, n)) / n
+    lam = np.maximum(lam, 0.0)
+    keep = np.where(ms > threshold * np.maximum(lam, 1e-300), ms - lam, 0.0)
+    out = (U * keep) @ U.T
+    return 0.5 * (out + out.T)

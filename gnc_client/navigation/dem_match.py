@@ -218,40 +218,54 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
     # 1. coarse search, never narrower than min_search_correlations DEM-error lengths: a filter
     # that is already too sure of itself would otherwise hide the competing dips from the fit
     half = max(n_sigma * max(float(sigma_xy_m), 0.0), min_search_correlations * dem.correlation_m)
-    step = max(dem.cell_m, 2.0 * half / max(max_grid - 1, 1))
-    k = int(np.floor(half / step))
-    offs = np.arange(-k, k + 1) * step
-    ox, oy = np.meshgrid(offs, offs, indexing="ij")
-    ox, oy = ox.ravel(), oy.ravel()
-    z, _, _ = dem.sample(pts[None, :, 0] + ox[:, None], pts[None, :, 1] + oy[:, None])   # (m, n)
-    inside = np.isfinite(z)
-    frac = inside.mean(axis=1)
-    if frac.max() < min_inside_fraction:
-        return _fail(f"cloud leaves the DEM ({frac.max():.0%} of the points inside)", n)
-    e = np.where(inside, pts[None, :, 2] - z, np.nan)
     keep = max(int(0.9 * n), 3)
-    if fit_tilt:
-        # height offset and tilt per candidate by ridge least squares
-        X = np.column_stack([np.ones(n), ramp])
-        lam = dem.sigma_m**2 * infl_g / float(tilt_sigma_rad) ** 2
-        W = inside.astype(float)
-        A_cells = np.einsum("mn,ni,nj->mij", W, X, X) + np.diag([1e-9 * n, lam, lam])
-        g_cells = np.einsum("mn,ni->mi", np.where(inside, e, 0.0), X)
-        beta = np.linalg.solve(A_cells, g_cells[..., None])[..., 0]                      # (m, 3)
-        dev = np.where(inside, (e - beta @ X.T) ** 2, np.inf)
-        prior = lam * (beta[:, 1] ** 2 + beta[:, 2] ** 2)
-        dz = beta[:, 0]
-    else:
-        dz = np.nanmedian(e, axis=1)
-        dev = np.where(inside, (e - dz[:, None]) ** 2, np.inf)
-        prior = 0.0
-    # trimmed sum of squares (the worst 10 % of the residuals are blocks, edges, holes), each
-    # candidate over the best 90 % of its own points on the DEM and scaled to ``keep`` points: a
-    # cloud partly off the DEM must not make every candidate's sum infinite (the search would then
-    # return its first cell, a corner of the window, as the fix)
-    sse = _trimmed_sse(dev, inside.sum(axis=1), keep) + prior
-    sse = np.where(frac >= min_inside_fraction, sse, np.inf)
-    b = int(np.argmin(sse))
+    lam = dem.sigma_m**2 * infl_g / float(tilt_sigma_rad) ** 2 if fit_tilt else 0.0
+
+    def search(cx: float, cy: float, half_m: float) -> dict:
+        """Candidates on a square grid of offsets about (cx, cy): trimmed cost, height, tilt."""
+        step_m = max(dem.cell_m, 2.0 * half_m / max(max_grid - 1, 1))
+        kk = int(np.floor(half_m / step_m))
+        offs = np.arange(-kk, kk + 1) * step_m
+        gx, gy = np.meshgrid(cx + offs, cy + offs, indexing="ij")
+        gx, gy = gx.ravel(), gy.ravel()
+        z, _, _ = dem.sample(pts[None, :, 0] + gx[:, None], pts[None, :, 1] + gy[:, None])   # (m, n)
+        inside = np.isfinite(z)
+        frac = inside.mean(axis=1)
+        e = np.where(inside, pts[None, :, 2] - z, np.nan)
+        beta = None
+        if fit_tilt:
+            # height offset and tilt per candidate by ridge least squares
+            X = np.column_stack([np.ones(n), ramp])
+            W = inside.astype(float)
+            A_cells = np.einsum("mn,ni,nj->mij", W, X, X) + np.diag([1e-9 * n, lam, lam])
+            g_cells = np.einsum("mn,ni->mi", np.where(inside, e, 0.0), X)
+            beta = np.linalg.solve(A_cells, g_cells[..., None])[..., 0]                      # (m, 3)
+            dev = np.where(inside, (e - beta @ X.T) ** 2, np.inf)
+            prior = lam * (beta[:, 1] ** 2 + beta[:, 2] ** 2)
+            dz = beta[:, 0]
+        else:
+            dz = np.nanmedian(e, axis=1)
+            dev = np.where(inside, (e - dz[:, None]) ** 2, np.inf)
+            prior = 0.0
+        # trimmed sum of squares (the worst 10 % of the residuals are blocks, edges, holes), each
+        # candidate over the best 90 % of its own points on the DEM and scaled to ``keep`` points:
+        # a cloud partly off the DEM must not make every candidate's sum infinite (the search
+        # would then return its first cell, a corner of the window, as the fix)
+        sse = np.where(frac >= min_inside_fraction, _trimmed_sse(dev, inside.sum(axis=1), keep) + prior, np.inf)
+        return dict(ox=gx, oy=gy, sse=sse, dz=dz, beta=beta, frac=frac, step=step_m, side=2 * kk + 1,
+                    b=int(np.argmin(sse)))
+
+    coarse = search(0.0, 0.0, half)
+    if coarse["frac"].max() < min_inside_fraction:
+        return _fail(f"cloud leaves the DEM ({coarse['frac'].max():.0%} of the points inside)", n)
+    grids = [coarse]
+    if coarse["step"] > 2.0 * dem.cell_m:
+        # a wide window (a poor estimate) is searched coarse first, then finely about its best
+        cb = coarse["b"]
+        grids.append(search(float(coarse["ox"][cb]), float(coarse["oy"][cb]),
+                            max(1.5 * coarse["step"], min_search_correlations * dem.correlation_m)))
+    g = grids[-1]
+    ox, oy, sse, dz, beta, b, step = g["ox"], g["oy"], g["sse"], g["dz"], g["beta"], g["b"], g["step"]
     t = np.array([ox[b], oy[b], -dz[b]])
     # the fitted tilt is what the cloud has; the Gauss-Newton tilt is the correction applied to it
     psi = -beta[b, 1:] if fit_tilt else np.zeros(2)
@@ -323,10 +337,13 @@ def match_cloud(points_scene_m: np.ndarray, body_position_m: np.ndarray, dem: De
         cov[:2, 2] = cov[2, :2] = 0.0
     # the other dips of the coarse search, weighed by how far the DEM error's own energy could
     # lift one above the best (module text, "Competing dips")
-    dips, p_other = _competing_dips(sse, 2 * k + 1, b, np.stack([ox - ox[b], oy - oy[b]], axis=1),
-                                    2.0 * infl_g * dem.sigma_m**2 * np.sqrt(max(len(cells_g), 1)))
-    if p_other > 0.0:
-        cov[:2, :2] = _psd_max(cov[:2, :2], dips)
+    sigma_sse = 2.0 * infl_g * dem.sigma_m**2 * np.sqrt(max(len(cells_g), 1))
+    for grid in grids:
+        gb = grid["b"]
+        dips, p_other = _competing_dips(grid["sse"], grid["side"], gb,
+                                        np.stack([grid["ox"] - t[0], grid["oy"] - t[1]], axis=1), sigma_sse)
+        if p_other > 0.0:
+            cov[:2, :2] = _psd_max(cov[:2, :2], dips)
     # with the tilt in the fit, it absorbs its share of an attitude error
     Mth = translation_attitude_jacobian(Jt, w, lever, A)
     fix = DemFix(True, t, cov, Mth, int(ok.sum()), float(np.sqrt(s2)))

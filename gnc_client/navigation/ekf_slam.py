@@ -137,6 +137,8 @@ class UpdateReport:
     rejected_ids: np.ndarray        # failed the Mahalanobis gate
     invalid_ids: np.ndarray         # non-finite input, behind the sensor, unknown id
     nis: np.ndarray                 # squared Mahalanobis of every gated observation (accepted + rejected)
+    # the innovation covariance of a robot-only measurement (observe_robot), before the update
+    innovation_covariance: np.ndarray | None = None
 
     @property
     def n_accepted(self) -> int:
@@ -515,9 +517,9 @@ def observe_robot(state: NavState, kind: str, z: np.ndarray, H_r: np.ndarray, R:
         H[:, ROBOT_DIM + 3 * slot:ROBOT_DIM + 3 * slot + 3] = block
     inn = M.innovation(z, H, state.covariance, R)
     if inn.mahalanobis2 > M.gate_threshold(m, gate_probability):
-        return state, UpdateReport(kind, empty, np.array([-1]), empty, np.array([inn.mahalanobis2]))
+        return state, UpdateReport(kind, empty, np.array([-1]), empty, np.array([inn.mahalanobis2]), inn.S)
     return kalman_update(state, z, H, R), UpdateReport(kind, np.array([-1]), empty, empty,
-                                                       np.array([inn.mahalanobis2]))
+                                                       np.array([inn.mahalanobis2]), inn.S)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -423,13 +423,18 @@ class TerrainRelativeNavigator:
 
     _BLOCKS = {"position": M.P_SL, "velocity": M.V_SL, "attitude": M.TH_SL}
 
-    def _watch(self, sensor: str, t_s: float, rep: E.UpdateReport | None, dof: int, block: str, offset) -> None:
+    def _watch(self, sensor: str, t_s: float, rep: E.UpdateReport | None, block: str, to_block: np.ndarray,
+               innovation) -> None:
         """Feed one gated measurement (accepted or rejected) to the consistency monitor and act on
-        a detection at once: the ``block`` covariance grows by the window's innovation second
-        moment, a DEM-fix detection also resets the fix bias, and an event says so."""
+        a detection at once: the ``block`` covariance grows by the window's excess innovation
+        second moment, a DEM-fix detection also resets the fix bias, and an event says so.
+        ``to_block`` (3 x m) maps the measurement's innovation onto the block's scene axes."""
         if not self.config.consistency_monitor or rep is None or len(rep.nis) == 0:
             return
-        det = self.monitor.add(sensor, t_s, float(rep.nis[0]), dof, block, offset)
+        A = np.asarray(to_block, float)
+        nu = np.asarray(innovation, float).reshape(-1)
+        S = None if rep.innovation_covariance is None else A @ rep.innovation_covariance @ A.T
+        det = self.monitor.add(sensor, t_s, float(rep.nis[0]), len(nu), block, A @ nu, S)
         if det is not None:
             self._inflate(det)
 
@@ -1024,7 +1029,7 @@ class TerrainRelativeNavigator:
             H_l = {k: Q @ v for k, v in H_l.items()}
         self.state, rep = E.observe_robot(st, "dem_fix", z, H, R, self.config.filter.gate_probability, H_l)
         self.reports.append(rep)
-        self._watch(lid.name + ".dem", t_s, rep, len(z), "position", Q.T @ np.asarray(z, float))
+        self._watch(lid.name + ".dem", t_s, rep, "position", Q.T, z)
         if rep.n_accepted == 0:
             self._event(t_s, "rejected", lid.name + ".dem", f"fix failed the gate (NIS {float(rep.nis[0]):.1f})")
             self._dem_rejects += 1
@@ -1149,7 +1154,7 @@ class TerrainRelativeNavigator:
         h, H = M.sensor_velocity_model(self.state.velocity_m_per_s, self.state.R_scene_body, self.lidar.T_body_sensor)
         self.state, rep = E.observe_robot(self.state, "velocity", v_meas - h, H, R, self.config.filter.gate_probability)
         self.reports.append(rep)
-        self._watch(self.lidar.name + ".velocity", t_s, rep, 3, "velocity", R_ss @ (v_meas - h))
+        self._watch(self.lidar.name + ".velocity", t_s, rep, "velocity", R_ss, v_meas - h)
 
     def velocity_aid(self, t_s: float, velocity_m_per_s, covariance) -> E.UpdateReport | None:
         """Scene-frame velocity measurement with its 3x3 covariance."""
@@ -1176,7 +1181,7 @@ class TerrainRelativeNavigator:
         z = M.attitude_residual(quat_to_matrix(q / np.linalg.norm(q)), h)
         self.state, rep = E.observe_robot(self.state, "attitude", z, H, R, self.config.filter.gate_probability)
         self.reports.append(rep)
-        self._watch("star_tracker", t_s, rep, 3, "attitude", z)
+        self._watch("star_tracker", t_s, rep, "attitude", np.eye(3), z)
         if rep.n_accepted == 0:
             self._event(t_s, "rejected", "star_tracker", f"attitude failed the gate (NIS {float(rep.nis[0]):.1f})")
         return rep
@@ -1223,7 +1228,7 @@ class TerrainRelativeNavigator:
             H[:, 6:9] = np.asarray(J_attitude, float).reshape(2, 3)
         self.state, rep = E.observe_robot(self.state, "position_fix", xy - h, H, R, self.config.filter.gate_probability)
         self.reports.append(rep)
-        self._watch("map_relative", t_s, rep, 2, "position", np.r_[xy - h, 0.0])
+        self._watch("map_relative", t_s, rep, "position", np.eye(3)[:, :2], xy - h)
         if rep.n_accepted == 0:
             self._event(t_s, "rejected", "map_relative", f"fix failed the gate (NIS {float(rep.nis[0]):.1f})")
         return rep

@@ -81,3 +81,19 @@ def test_the_monitor_can_be_switched_off():
     for k in range(8):
         nav.position_fix(float(k), np.array([0.0, 10.0]), 0.25 * np.eye(2))
     assert not [e for e in nav.drain_events() if e["kind"] == "consistency"]
+
+
+def test_the_inflation_is_only_the_excess_over_the_stated_covariance():
+    """Innovations consistent with a wide stated sigma along y (a fix that knows y poorly) and
+    biased along x: the inflation lies along x alone, as large as the bias beyond its sigma."""
+    rng = np.random.default_rng(5)
+    mon = ConsistencyMonitor(ConsistencyConfig(min_count=4, max_count=12))
+    S = np.diag([0.25, 400.0, 0.25])
+    det = None
+    for k in range(12):
+        nu = np.array([3.0, 20.0 * rng.standard_normal(), 0.5 * rng.standard_normal()])
+        det = det or mon.add("dem", 2.0 * k, float(nu @ np.linalg.solve(S, nu)), 3, "position", nu, S)
+    assert det is not None
+    w, V = np.linalg.eigh(det.inflation)
+    assert abs(V[0, -1]) > 0.98 and np.sqrt(w[-1]) == pytest.approx(np.sqrt(9.0 - 0.25), rel=0.1)
+    assert w[-2] < 0.2 * w[-1]

@@ -24,7 +24,7 @@ from sensor_server.daemon import start_in_thread
 from test_daemon_fakes import DOWN_WXYZ, Raw, make_backends
 
 FRAMES_PER_CONNECTION = 7
-EXAMPLES = 380  # ~ 380 x (7 + tail) answered frames on greeted connections; counted, must reach 2,000
+EXAMPLES = 440  # ~ 440 x (7 + tail) answered frames, most on greeted connections; counted, must reach 2,000
 
 scalars = st.one_of(
     st.none(), st.booleans(), st.integers(-(2**63), 2**64 - 1), st.floats(allow_nan=True, allow_infinity=True),

@@ -2,15 +2,13 @@
 
 Backends for the sensor daemon (sensor_server.backends.SensorBackend):
 
-    CameraBackend(scene, terrain, *, detail=True, lod_pixels=2.0, tile_cells=64)
-    ThermalBackend(scene, terrain, *, output="radiance", supersample=2, ...)
+    CameraBackend(scene, terrain, *, detail=True, lod_pixels=4.0, tile_cells=64)
+    ThermalBackend(scene, terrain, *, output="radiance", supersample=4, ...)
 
 Both build their GL context lazily in the first capture() (the daemon's
-worker thread) and must then be called from that thread only; the camera bakes
-its sun shading (bake.py) when it is constructed, which needs no context. ``terrain`` is
+worker thread) and must then be called from that thread only. ``terrain`` is
 a sensor_server.terrain.NestedTerrain (or anything with the same levels and
-height_m). Modules: context (EGL), terrain_gpu (upload, tiles, LOD), bake (sun
-visibility, normals and detail per terrain vertex), camera,
+height_m). Modules: context (EGL), terrain_gpu (upload, tiles, LOD), camera,
 thermal, radiometry (Planck, lunar-Lambert, radiance -> electrons), noise
 (detector), raycast, synthetic (analytic terrains for tests).
 """

@@ -1,4 +1,4 @@
-"""Optical camera: pinhole model, OpenGL projection, terrain radiance with baked sun shading, detector.
+"""Optical camera: pinhole model, OpenGL projection, shadow-mapped terrain radiance, detector.
 
 Pixel convention (OpenCV): pixel (u, v) is centred at integer coordinates,
 u to the right, v down, row 0 at the top of the image; pixel u covers
@@ -16,16 +16,17 @@ framebuffer bottom row first; :func:`gl_rows_to_image` turns it around, once.
 Supersampling by N renders N w x N h pixels with fx' = N fx and
 cx' = N (cx + 0.5) - 0.5, and averages N x N blocks (:func:`box_downsample`).
 
-Lighting (radiometry.py has the formulas): sun with cast shadows, fill light
-(hemispherical ambient) on every surface, optional lamp beside the lens with
-1/r^2 fall-off, sub-metre bump and albedo noise. Everything that depends only on
-the ground and the sun (the sun moves less than a degree in a landing) is baked
-per terrain vertex when the renderer starts (render/bake.py: sun visibility from
-a running maximum along the sun's azimuth, cos(incidence) of the detailed normal,
-the detailed albedo), box-averaged per level-of-detail stride like every layer;
-the vertex shader (shaders/camera.vert) adds what depends on the view (the
-lunar-Lambert emission term, the ice lobe, the lamp) and the fragments only
-interpolate. A frame is one pass: no shadow map, no per-fragment noise.
+Lighting (radiometry.py has the formulas): sun with cast shadows from a
+shadow map, fill light (hemispherical ambient) on every surface, optional
+lamp beside the lens with 1/r^2 fall-off, procedural sub-metre bump and
+albedo noise faded below the pixel footprint. The sun's shadow map is an
+orthographic light view fitted around the camera's footprint on the terrain
+(rays through an 11 x 11 grid of pixels, intersected with the height field),
+so its texels go where the camera looks; a slope-scaled depth bias and 3 x 3
+PCF keep lit slopes free of acne. Casters are drawn at the highest point of
+each coarse vertex's window, and tiles under every receiver's sun ray are
+culled (terrain_gpu.keep_shadow_casters), so that low-sun shadows keep their
+length and place.
 """
 from __future__ import annotations
 
@@ -43,18 +44,28 @@ from scenes.frames import gl_view_matrix, pose_to_transform
 
 from . import radiometry
 from .context import ThreadBoundContext
-from .bake import camera_layers, sun_visibility
 from .noise import AUTO_EXPOSURE_TARGET_FRACTION, DetectorModel, auto_exposure_s, expose, request_rng
-from .terrain_gpu import DEFAULT_TILE_CELLS, TerrainGPU, frustum_planes, prepare_levels
+from .raycast import HeightSampler, intersect_heightfield
+from .terrain_gpu import DEFAULT_TILE_CELLS, TerrainGPU, frustum_planes, keep_shadow_casters
 
 # Triangle legs 2-4 output pixels (a triangle covers 2-8 px^2). llvmpipe pays per triangle on
 # one thread for set-up; at 2.83 px (1-4 px^2) a 1024^2 frame drew twice the triangles for no
 # gain in ORB matches (bench_render.py, test_render_orb.py).
 DEFAULT_LOD_PIXELS = 4.0
-# The optical camera's triangles are half as long: it shades per vertex (the baked sun shading
-# and detail), so its texture is no finer than its vertices, and ORB tracking at 800-1000 m
-# needs texture at 2 output pixels (bench_orb_tracking.py).
-CAMERA_LOD_PIXELS = 2.0
+# Shadow casters at up to one stride coarser than the receivers, each coarse vertex at its
+# window's highest point (terrain_gpu.max_prefilter). Under a 12 deg sun a shadow is 4.7x as
+# long as its caster is high: box-averaged casters two strides coarser shortened them by a
+# quarter and put shadow edges metres toward the sun (test_low_sun_shadow_has_the_analytic_...),
+# which biased map-relative navigation fixes by ~7 m across the canyon (now 0.0 +- 1.1 m on 23
+# true-pose frames). Factor 1 cost 0.44 s at 300 m (bench_render.py); 2 overshot the shadows.
+SHADOW_LOD_FACTOR = 1.5
+# Receivers lie between the footprint's sample points: casters are kept down to this much below
+# the lowest sample's sun ray (keep_shadow_casters).
+SHADOW_RECEIVER_MARGIN_M = 20.0
+# Shadow texels of 1.5 output pixels where the nearest quarter of the footprint lies: the PCF
+# filter spans 3 x 3 texels, so finer texels only sharpen a penumbra the noise hides anyway.
+SHADOW_TEXEL_PIXELS = 1.5
+
 
 # ---------------------------------------------------------------------------
 # Pinhole model and GL matrices
@@ -113,29 +124,29 @@ def gl_projection_matrix(intr: CameraIntrinsics, near_m: float, far_m: float) ->
     return P
 
 
+def gl_ortho_matrix(left, right, bottom, top, near, far) -> np.ndarray:
+    M = np.eye(4)
+    M[0, 0] = 2.0 / (right - left)
+    M[1, 1] = 2.0 / (top - bottom)
+    M[2, 2] = -2.0 / (far - near)
+    M[0, 3] = -(right + left) / (right - left)
+    M[1, 3] = -(top + bottom) / (top - bottom)
+    M[2, 3] = -(far + near) / (far - near)
+    return M
+
+
 def gl_rows_to_image(gl_rows: np.ndarray) -> np.ndarray:
     """GL framebuffer rows (bottom row first) -> image rows (row 0 at the top, OpenCV). The one row flip."""
     return np.ascontiguousarray(np.asarray(gl_rows)[::-1])
 
 
 def box_downsample(image: np.ndarray, factor: int) -> np.ndarray:
-    """Mean over factor x factor blocks (supersampling); float32 out.
-
-    Summed in float32, one strided plane at a time: a few terms of like magnitude lose nothing
-    a float32 image keeps, at a tenth of the cost of a float64 reduction.
-    """
+    """Mean over factor x factor blocks (supersampling); float32 out."""
     k = int(factor)
-    img = np.asarray(image, dtype=np.float32)
     if k == 1:
-        return img
-    h, w = img.shape[0] // k, img.shape[1] // k
-    img = img[: h * k, : w * k]
-    acc = np.zeros((h, w), np.float32)
-    for i in range(k):
-        for j in range(k):
-            acc += img[i::k, j::k]
-    acc *= np.float32(1.0 / (k * k))
-    return acc
+        return np.asarray(image, dtype=np.float32)
+    h, w = image.shape[0] // k, image.shape[1] // k
+    return image[: h * k, : w * k].reshape(h, k, w, k).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
 
 
 def mat_bytes(M: np.ndarray) -> bytes:
@@ -163,27 +174,20 @@ def shader_source(name: str, defines: dict[str, int] | None = None) -> str:
 
 
 class ProgramPair:
-    """One terrain shader compiled without (plain) and with (hole) the finer-level cut-out, and,
-    for a fragment shader that has one (``//#has USE_DETAIL``), with its per-fragment detail.
+    """One terrain shader compiled twice: without (plain) and with (hole) the finer-level cut-out.
 
     Only tiles straddling a finer level's square need the per-fragment discard;
     every other tile uses the plain program, which keeps early depth rejection.
-    The detail program (hole test included) draws the tiles whose grid is coarser than
-    the pixels (terrain_gpu.TileSelection.coarse_grid); without one, the hole program does.
     """
 
     def __init__(self, ctx: moderngl.Context, vertex: str, fragment: str):
         self.plain = ctx.program(vertex_shader=shader_source(vertex),
-                                 fragment_shader=shader_source(fragment, {"USE_HOLE": 0, "USE_DETAIL": 0}))
+                                 fragment_shader=shader_source(fragment, {"USE_HOLE": 0}))
         self.hole = ctx.program(vertex_shader=shader_source(vertex),
-                                fragment_shader=shader_source(fragment, {"USE_HOLE": 1, "USE_DETAIL": 0}))
-        self.detail = self.hole
-        if "//#has USE_DETAIL" in shader_source(fragment):
-            self.detail = ctx.program(vertex_shader=shader_source(vertex),
-                                      fragment_shader=shader_source(fragment, {"USE_HOLE": 1, "USE_DETAIL": 1}))
+                                fragment_shader=shader_source(fragment, {"USE_HOLE": 1}))
 
     def __iter__(self):
-        return iter((self.plain, self.hole) if self.detail is self.hole else (self.plain, self.hole, self.detail))
+        return iter((self.plain, self.hole))
 
     def __contains__(self, name: str) -> bool:
         return name in self.plain or name in self.hole
@@ -248,6 +252,70 @@ def view_geometry(T_scene_optical: np.ndarray, clearance_m: float, intr_render: 
     return ViewGeometry(eye, T_scene_optical[:3, :3].copy(), V_shift, P, near, far, frustum_planes(P @ V))
 
 
+@dataclass(frozen=True)
+class LightBox:
+    vp_shift: np.ndarray        # light clip-from-(scene - eye)
+    planes_world: np.ndarray
+    texel_m: float
+    depth_range_m: float
+    size_px: int                # texels a side actually used (<= the shadow map's size)
+
+
+def camera_footprint_m(height_fn, view: ViewGeometry, intr: CameraIntrinsics, grid: int = 11) -> np.ndarray:
+    """Scene points where a grid x grid set of pixel rays meets the terrain (misses dropped).
+
+    Geometric steps and 10 bisections: ~0.2 % of range, plenty for fitting the light box.
+    """
+    u = np.linspace(-0.5, intr.width_px - 0.5, grid)
+    v = np.linspace(-0.5, intr.height_px - 0.5, grid)
+    U, Vv = np.meshgrid(u, v)
+    d = intr.rays_optical(U.ravel(), Vv.ravel()) @ view.R_scene_optical.T
+    t = intersect_heightfield(height_fn, view.eye_m, d, view.far_m, t_min_m=view.near_m, n_steps=96,
+                              refine=10)
+    ok = np.isfinite(t)
+    return view.eye_m + d[ok] * t[ok, None]
+
+
+def fit_light_box(to_sun: np.ndarray, footprint_m: np.ndarray, eye_m: np.ndarray, bounds_box_m: np.ndarray,
+                  shadow_map_px: int, texel_target_m: float = 0.0) -> LightBox:
+    """Orthographic sun view whose x-y window covers the footprint; depth spans the possible occluders.
+
+    The map uses only as many texels a side as give texel_target_m (a camera
+    pixel's footprint), at most shadow_map_px: finer texels than the pixels
+    only cost fill rate.
+    """
+    z = np.asarray(to_sun, float) / np.linalg.norm(to_sun)
+    ref = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.99 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(ref, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])           # light-from-scene rotation; the light looks along -z (away from the sun)
+    V = np.eye(4)
+    V[:3, :3] = R
+    fp = (footprint_m - eye_m) @ R.T
+    lo, hi = fp[:, :2].min(0), fp[:, :2].max(0)
+    pad = 0.03 * (hi - lo).max() + 1.0
+    lo, hi = lo - pad, hi + pad
+    # Depth: nothing behind the footprint (away from the sun) can shadow it, and toward the sun
+    # only terrain below the top of the map: a light ray from a footprint point climbs above
+    # z_max after (z_max - z) / s_z metres. The terrain's bounding box caps both.
+    corners = np.array([[a, b, c] for a in bounds_box_m[0:2] for b in bounds_box_m[2:4] for c in bounds_box_m[4:6]])
+    cz = (corners - eye_m) @ R.T
+    z_top = cz[:, 2].max()
+    if z[2] > 1e-3:
+        z_top = min(z_top, float(np.max(fp[:, 2] + (bounds_box_m[5] - footprint_m[:, 2]) / z[2])))
+    near, far = -z_top - 1.0, -fp[:, 2].min() + 1.0 + pad
+    P = gl_ortho_matrix(lo[0], hi[0], lo[1], hi[1], near, far)
+    vp = P @ V
+    T_shift = np.eye(4)
+    T_shift[:3, 3] = -eye_m
+    window = float((hi - lo).max())
+    size = shadow_map_px
+    if texel_target_m > 0:
+        size = int(np.clip(math.ceil(window / texel_target_m / 64.0) * 64, 256, shadow_map_px))
+    return LightBox(vp, frustum_planes(vp @ T_shift), window / size, float(far - near), size)
+
+
 # ---------------------------------------------------------------------------
 # Shading parameters
 
@@ -292,36 +360,24 @@ class OpticalShading:
 @dataclass(frozen=True)
 class RenderStats:
     triangles: int
+    shadow_triangles: int
     near_m: float
     far_m: float
     render_s: float
+    shadow_texel_m: float
+    shadow_px: int = 0
 
 
 # ---------------------------------------------------------------------------
 # The renderer (one GL context, one thread)
 
 
-def prepare_camera_levels(terrain, shading: OpticalShading, shadows: bool = True,
-                          tile_cells: int = DEFAULT_TILE_CELLS):
-    """The camera's levels ready for upload: shading baked (render/bake.py), prefiltered, packed."""
-    levels = list(terrain.levels)
-    vis = sun_visibility(levels, shading.to_sun) if shadows and shading.sun_up else [None] * len(levels)
-    return prepare_levels(terrain, tile_cells, layers=lambda i, lev: camera_layers(lev, shading, vis[i]))
-
-
 class CameraRenderer:
-    """Terrain radiance images for one camera. Create and call on one thread (see context.py).
-
-    ``shadows``: bake the sun's cast shadows (otherwise every facet facing the sun is lit).
-    ``fragment``: the fragment shader (shaders/); "trivial.frag" is the benchmark's baseline.
-    ``prepared``: the levels from :func:`prepare_camera_levels` with the same terrain, shading,
-    shadows and tile_cells (made beforehand on any thread); otherwise they are made here.
-    """
+    """Terrain radiance images for one camera. Create and call on one thread (see context.py)."""
 
     def __init__(self, terrain, intrinsics: CameraIntrinsics, shading: OpticalShading, *, supersample: int = 1,
-                 shadows: bool = True, lod_pixels: float = CAMERA_LOD_PIXELS,
-                 tile_cells: int = DEFAULT_TILE_CELLS, gl: ThreadBoundContext | None = None,
-                 fragment: str = "camera.frag", prepared=None):
+                 shadows: bool = True, shadow_map_px: int = 2048, lod_pixels: float = DEFAULT_LOD_PIXELS,
+                 tile_cells: int = DEFAULT_TILE_CELLS, gl: ThreadBoundContext | None = None):
         if supersample < 1:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
         self.terrain = terrain
@@ -329,26 +385,29 @@ class CameraRenderer:
         self.shading = shading
         self.supersample = int(supersample)
         self.shadows = bool(shadows)
+        self.shadow_map_px = int(shadow_map_px)
         self.lod_pixels = float(lod_pixels)
-        t0 = time.perf_counter()
-        if prepared is None:
-            prepared = prepare_camera_levels(terrain, shading, self.shadows, tile_cells)
-        self._own_gl = gl is None               # a context handed in stays its owner's to release
+        self.heights = HeightSampler(terrain.levels)
         self.gl = gl or ThreadBoundContext()
         self.ctx = self.gl.ctx
         with self.ctx:
-            self._init_gl(tile_cells, fragment, prepared)
-        self.bake_s = time.perf_counter() - t0
+            self._init_gl(tile_cells)
 
-    def _init_gl(self, tile_cells: int, fragment: str, prepared) -> None:
+    def _init_gl(self, tile_cells: int) -> None:
         ctx, intrinsics = self.ctx, self.intrinsics
-        self.gpu = TerrainGPU(ctx, self.terrain, tile_cells, prepared=prepared)
-        vertex = "terrain.vert" if fragment == "trivial.frag" else "camera.vert"
-        self.prog = make_program(ctx, vertex, fragment)
+        self.gpu = TerrainGPU(ctx, self.terrain, tile_cells)
+        self.prog = make_program(ctx, "terrain.vert", "camera.frag")
+        self.prog_shadow = make_program(ctx, "terrain.vert", "shadow.frag")
         rw, rh = intrinsics.width_px * self.supersample, intrinsics.height_px * self.supersample
         self._color = ctx.texture((rw, rh), 1, dtype="f4")
         self._depth = ctx.depth_renderbuffer((rw, rh))
         self.fbo = ctx.framebuffer(color_attachments=[self._color], depth_attachment=self._depth)
+        S = self.shadow_map_px if self.shadows else 1
+        self.shadow_tex = ctx.depth_texture((S, S))
+        self.shadow_tex.compare_func = "<="
+        self.shadow_tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.shadow_tex.repeat_x = self.shadow_tex.repeat_y = False
+        self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_tex)
         self._set_static_uniforms()
 
     def _set_static_uniforms(self):
@@ -361,7 +420,8 @@ class CameraRenderer:
                             ("u_lamp_cos_half", math.cos(math.radians(s.illuminator_beam_deg) / 2.0)),
                             ("u_detail", 1.0 if s.detail else 0.0), ("u_detail_slope", s.detail_slope),
                             ("u_detail_albedo", s.detail_albedo), ("u_detail_wavelength_m", s.detail_wavelength_m),
-                            ("u_detail_octaves", s.detail_octaves), ("u_seed", s.seed & 0xFFFFFFFF)]:
+                            ("u_detail_octaves", s.detail_octaves), ("u_seed", s.seed & 0xFFFFFFFF),
+                            ("u_shadow", 1)]:
             p.set(name, value)
 
     def render_radiance(self, T_scene_optical: np.ndarray, clearance_m: float) -> tuple[np.ndarray, RenderStats]:
@@ -376,15 +436,48 @@ class CameraRenderer:
         ctx = self.ctx
         intr_r = self.intrinsics.scaled(self.supersample)
         view = view_geometry(np.asarray(T_scene_optical, float), clearance_m, intr_r, self.gpu.bounds_box_m)
-        sel = self.gpu.select(view.planes_world, view.eye_m, 1.0 / self.intrinsics.fx_px, self.lod_pixels)
+        rad_per_px = 1.0 / self.intrinsics.fx_px
+        sel = self.gpu.select(view.planes_world, view.eye_m, rad_per_px, self.lod_pixels)
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE)
+        use_shadow = self.shadows and self.shading.sun_up
+        shadow_tris, texel = 0, 0.0
+        if use_shadow:
+            fp = camera_footprint_m(self.heights, view, self.intrinsics)
+            if len(fp) == 0:
+                use_shadow = False
+            else:
+                d25 = float(np.percentile(np.linalg.norm(fp - view.eye_m, axis=1), 25))
+                box = fit_light_box(np.array(self.shading.to_sun), fp, view.eye_m, self.gpu.bounds_box_m,
+                                    self.shadow_map_px, texel_target_m=SHADOW_TEXEL_PIXELS * d25 * rad_per_px)
+                sel_sh = self.gpu.select(box.planes_world, view.eye_m, rad_per_px,
+                                         self.lod_pixels * SHADOW_LOD_FACTOR)
+                sel_sh = keep_shadow_casters(self.gpu.tiles, sel_sh, np.array(self.shading.to_sun), fp,
+                                             margin_m=SHADOW_RECEIVER_MARGIN_M)
+                self.shadow_fbo.use()
+                S = box.size_px
+                ctx.viewport = (0, 0, S, S)
+                self.shadow_fbo.clear(depth=1.0, viewport=(0, 0, S, S))
+                ps = self.prog_shadow
+                ps.write("u_vp", mat_bytes(box.vp_shift))
+                ps.set("u_shift", tuple(view.eye_m))
+                ps.set("u_caster_heights", 1)
+                shadow_tris = self.gpu.draw(ps, sel_sh)
+                texel = box.texel_m
+                p = self.prog
+                p.write("u_light_vp", mat_bytes(box.vp_shift))
+                p.set("u_shadow_texel", (1.0 / self.shadow_map_px, 1.0 / self.shadow_map_px))
+                p.set("u_shadow_uv_scale", S / self.shadow_map_px)
+                p.set("u_shadow_texel_m", box.texel_m)
+                p.set("u_light_depth_m", box.depth_range_m)
         p = self.prog
+        p.set("u_use_shadow", 1 if use_shadow else 0)
         p.write("u_vp", mat_bytes(view.proj @ view.view_shift))
         p.set("u_shift", tuple(view.eye_m))
         R = view.R_scene_optical
-        p.set("u_lamp_rel", tuple(R @ np.array(self.shading.lamp_offset_optical_m)))
+        p.set("u_lamp_pos", tuple(view.eye_m + R @ np.array(self.shading.lamp_offset_optical_m)))
         p.set("u_lamp_dir", tuple(R[:, 2]))
+        self.shadow_tex.use(location=1)
         self.fbo.use()
         ctx.viewport = (0, 0, intr_r.width_px, intr_r.height_px)
         self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
@@ -392,13 +485,14 @@ class CameraRenderer:
         raw = np.frombuffer(self.fbo.read(components=1, dtype="f4"), dtype=np.float32)
         img = gl_rows_to_image(raw.reshape(intr_r.height_px, intr_r.width_px))
         out = box_downsample(img, self.supersample)
-        return out, RenderStats(tris, view.near_m, view.far_m, time.perf_counter() - t0)
+        stats = RenderStats(tris, shadow_tris, view.near_m, view.far_m, time.perf_counter() - t0, texel,
+                            box.size_px if use_shadow else 0)
+        return out, stats
 
     def release(self) -> None:
         with self.ctx:
             self.gpu.release()
-        if self._own_gl:
-            self.gl.release()
+        self.gl.release()
 
 
 # ---------------------------------------------------------------------------
@@ -414,7 +508,7 @@ class CameraBackend:
 
     sensor = "camera"
 
-    def __init__(self, scene, terrain, *, detail: bool = True, lod_pixels: float = CAMERA_LOD_PIXELS,
+    def __init__(self, scene, terrain, *, detail: bool = True, lod_pixels: float = DEFAULT_LOD_PIXELS,
                  tile_cells: int = DEFAULT_TILE_CELLS):
         cam = scene.sensors.camera
         self.scene = scene
@@ -431,11 +525,6 @@ class CameraBackend:
         self._lod_pixels = lod_pixels
         self._tile_cells = tile_cells
         self._renderer: CameraRenderer | None = None
-        # The shading bake needs no GL context: done here, when the server builds its backends,
-        # so that the first capture only uploads (the context belongs to the capture thread).
-        t0 = time.perf_counter()
-        self._prepared = prepare_camera_levels(terrain, self.shading, cam.shadows, tile_cells)
-        self.bake_s = time.perf_counter() - t0
 
     def model(self) -> dict[str, Any]:
         c, i, d = self.config, self.intrinsics, self.detector
@@ -456,8 +545,7 @@ class CameraBackend:
             "exposure_s": c.exposure_s, "auto_exposure": c.auto_exposure,
             "auto_exposure_target_fraction": AUTO_EXPOSURE_TARGET_FRACTION,
             "exposure_min_s": self.exposure_min_s, "exposure_max_s": self.exposure_max_s,
-            "supersample": c.supersample, "shadows": c.shadows,
-            "shadow_method": "sun visibility baked per terrain vertex at start-up (the sun is fixed in a scene)",
+            "supersample": c.supersample, "shadows": c.shadows, "shadow_map_px": c.shadow_map_px,
             "illuminator_W": c.illuminator_W, "illuminator_beam_deg": c.illuminator_beam_deg,
             "solar_irradiance_W_per_m2": self.shading.solar_irradiance_W_per_m2,
             "fill_light_fraction": self.shading.fill_light_fraction,
@@ -472,9 +560,8 @@ class CameraBackend:
         if self._renderer is None:
             c = self.config
             self._renderer = CameraRenderer(self.terrain, self.intrinsics, self.shading, supersample=c.supersample,
-                                            shadows=c.shadows, lod_pixels=self._lod_pixels,
-                                            tile_cells=self._tile_cells, prepared=self._prepared)
-            self._prepared = None      # uploaded: the GL copy is the one kept
+                                            shadows=c.shadows, shadow_map_px=c.shadow_map_px,
+                                            lod_pixels=self._lod_pixels, tile_cells=self._tile_cells)
         return self._renderer
 
     def render_radiance(self, position_m, attitude_wxyz) -> tuple[np.ndarray, RenderStats]:
@@ -497,7 +584,7 @@ class CameraBackend:
             "width": self.intrinsics.width_px, "height": self.intrinsics.height_px,
             "dtype": dn.dtype.name, "data": dn,
             "exposure_s": exposure, "gain_e_per_DN": self.detector.gain_e_per_DN,
-            "triangles": stats.triangles,
+            "triangles": stats.triangles + stats.shadow_triangles,
         }
 
     def close(self) -> None:

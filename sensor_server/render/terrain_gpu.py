@@ -3,9 +3,9 @@
 Layout
 ------
 Each level becomes one RGBA32UI texture atlas of packed vertex layers
-(:func:`pack_layers`): height_m, albedo, ice fraction (material == 1) and the
-consumer's shading layers (emitted band radiance for the thermal camera; the
-baked sun shading and normal of render/bake.py for the optical one), read with a single texelFetch per vertex
+(:func:`pack_layers`): height_m, shadow-caster height_m, albedo, ice fraction (material == 1)
+and an auxiliary channel (temperature_K for the optical camera, emitted band
+radiance for the thermal camera), read with a single texelFetch per vertex
 (llvmpipe shades vertices on one thread, so vertex work is what LOD saves);
 there are no vertex buffers. The atlas holds the full-resolution grid and, beside
 it, one prefiltered grid per stride s = 2, 4, ...: the layers box-averaged
@@ -14,8 +14,10 @@ the mean albedo, ice fraction and *radiance* of what it covers instead of
 point samples that alias (a hot fissure narrower than s cells would flicker
 in and out of a thermal image otherwise). A vertex is named by its index in
 the level's (n x n) vertex grid, ``iy * n + ix``, and the vertex shader
-(shaders/terrain.vert, camera.vert) fetches its layers from the grid of its stride.
-The level is cut into square
+(shaders/terrain.vert) fetches its layers from the grid of its stride. The
+packed normal (numpy, neighbours at +-1 in that grid) is kept in the texel, but
+the fragment shaders shade with face normals from screen derivatives, which
+saves three interpolants per triangle. The level is cut into square
 tiles of ``tile_cells`` cells. For every stride s = 1, 2, 4, ... tile_cells
 one *index pattern* is precomputed: the triangles of a tile at stride s, as
 offsets from the tile's first vertex, plus a skirt (a vertical curtain
@@ -38,7 +40,7 @@ the seam even where their heights differ slightly.
 Level of detail: for each tile, the stride is the largest power of two with
 stride * spacing_m <= lod_pixels * d / fx, d the distance from the eye to the
 tile's bounding box, so that a triangle spans about lod_pixels output pixels.
-Tiles outside the view frustum are culled.
+Tiles outside the view frustum (or the shadow map's light box) are culled.
 """
 from __future__ import annotations
 
@@ -219,12 +221,10 @@ def lod_stride_log2(distance_m: np.ndarray, spacing_m: float, rad_per_px: float,
 
 @dataclass(frozen=True)
 class TileSelection:
-    """Per level: selected tile ids, their log2 strides, and (optional) which of them the grid
-    cannot resolve: full-resolution tiles whose triangles still span more than lod_pixels."""
+    """Per level: selected tile ids and their log2 strides."""
 
     tiles: tuple[np.ndarray, ...]
     stride_log2: tuple[np.ndarray, ...]
-    coarse_grid: tuple[np.ndarray, ...] | None = None
 
     def triangles(self, levels: list[LevelTiles]) -> int:
         return int(sum(lt.tris_per_stride[s].sum() for lt, s in zip(levels, self.stride_log2)))
@@ -232,13 +232,11 @@ class TileSelection:
 
 def select_tiles(levels: list[LevelTiles], planes: np.ndarray, eye_m: np.ndarray, rad_per_px: float,
                  lod_pixels: float) -> TileSelection:
-    tiles, strides, coarse = [], [], []
+    tiles, strides = [], []
     for lt in levels:
         ids = np.nonzero(lt.drawable)[0]
         box = lt.aabb_m[ids]
-        dist = aabb_distance_m(box, eye_m)
-        sl = lod_stride_log2(dist, lt.spacing_m, rad_per_px, lod_pixels, lt.max_stride_log2)
-        under = lod_pixels * dist * rad_per_px < lt.spacing_m
+        sl = lod_stride_log2(aabb_distance_m(box, eye_m), lt.spacing_m, rad_per_px, lod_pixels, lt.max_stride_log2)
         # Cull with the box grown by the skirt the chosen stride hangs below the tile.
         box = box.copy()
         box[:, 4] -= SKIRT_DROP_PER_STRIDE * lt.spacing_m * (1 << sl)
@@ -247,8 +245,31 @@ def select_tiles(levels: list[LevelTiles], planes: np.ndarray, eye_m: np.ndarray
         order = np.argsort(aabb_distance_m(lt.aabb_m[ids[keep]], eye_m), kind="stable")
         tiles.append(ids[keep][order])
         strides.append(sl[keep][order])
-        coarse.append(under[keep][order])
-    return TileSelection(tuple(tiles), tuple(strides), tuple(coarse))
+    return TileSelection(tuple(tiles), tuple(strides))
+
+
+def keep_shadow_casters(levels: list[LevelTiles], selection: TileSelection, to_sun: np.ndarray,
+                        receivers_m: np.ndarray, margin_m: float) -> TileSelection:
+    """Drop the tiles of a shadow-pass selection that cannot shadow any receiver point.
+
+    Along a sun ray ``q(p) = p_z - s_z (s . p)`` is constant (s the unit vector toward the sun),
+    and terrain at ``t`` blocks the ray from a receiver ``f`` only if ``q(t) >= q(f)``: a tile whose
+    highest ``q`` (a linear function: the max is at a corner of its box) is below every receiver's
+    ``q`` lies under all their sun rays.  ``margin_m`` covers receivers between the sample points.
+    Under a low sun the light box reaches a kilometre toward the sun, and most of it is such terrain.
+    """
+    s = np.asarray(to_sun, float) / np.linalg.norm(to_sun)
+    w = np.array([0.0, 0.0, 1.0]) - s[2] * s                   # q(p) = w . p
+    q_min = float(np.min(np.asarray(receivers_m, float) @ w)) - margin_m
+    tiles, strides = [], []
+    for lt, ids, sl in zip(levels, selection.tiles, selection.stride_log2):
+        b = lt.aabb_m[ids]
+        # max of w . p over the box: per axis, the bound that w's sign picks
+        q_max = sum(np.where(w[k] >= 0, b[:, 2 * k + 1], b[:, 2 * k]) * w[k] for k in range(3))
+        keep = q_max >= q_min
+        tiles.append(ids[keep])
+        strides.append(sl[keep])
+    return TileSelection(tuple(tiles), tuple(strides))
 
 
 def indirect_commands(lt: LevelTiles, ids: np.ndarray, stride_log2: np.ndarray) -> np.ndarray:
@@ -281,71 +302,64 @@ def terrain_bounds_box_m(levels) -> np.ndarray:
 
 def box_prefilter(a: np.ndarray, stride: int) -> np.ndarray:
     """Mean of an (n, n, C) grid over [i s - s/2, i s + s/2]^2 (clipped to the grid) at every s-th vertex."""
-    return box_prefilters(a, [stride])[0]
-
-
-def box_prefilters(a: np.ndarray, strides) -> list[np.ndarray]:
-    """:func:`box_prefilter` for several strides, sharing the running sum down the columns."""
     n = a.shape[0]
-    cs0 = np.cumsum(a.astype(np.float64), axis=0)
-    cs0 = np.concatenate([np.zeros_like(cs0[:1]), cs0], axis=0)
-    out = []
-    for stride in strides:
-        idx = np.arange(0, n, stride)
-        lo = np.clip(idx - stride // 2, 0, n - 1)
-        hi = np.clip(idx + stride // 2, 0, n - 1)
-        cnt = (hi - lo + 1).astype(np.float64)
-        rows = (cs0[hi + 1] - cs0[lo]) / cnt[:, None, None]
-        cs = np.cumsum(rows, axis=1)
-        cs = np.concatenate([np.zeros_like(cs[:, :1]), cs], axis=1)
-        out.append(((cs[:, hi + 1] - cs[:, lo]) / cnt[None, :, None]).astype(np.float32))
-    return out
+    idx = np.arange(0, n, stride)
+    lo = np.clip(idx - stride // 2, 0, n - 1)
+    hi = np.clip(idx + stride // 2, 0, n - 1)
+    cnt = (hi - lo + 1).astype(np.float64)
+    out = a.astype(np.float64)
+    for axis in (0, 1):
+        cs = np.cumsum(out, axis=axis)
+        cs = np.concatenate([np.zeros_like(np.take(cs, [0], axis=axis)), cs], axis=axis)
+        sums = np.take(cs, hi + 1, axis=axis) - np.take(cs, lo, axis=axis)
+        shape = [1, 1, 1]
+        shape[axis] = -1
+        out = sums / cnt.reshape(shape)
+    return out.astype(np.float32)
 
 
-def pack_layers(layers: np.ndarray) -> np.ndarray:
-    """(m, m, C) float layers -> (m, m, 4) uint32 texels read by the vertex shaders with one texelFetch.
+def max_prefilter(h: np.ndarray, stride: int) -> np.ndarray:
+    """Max of an (n, n) grid over the same windows as :func:`box_prefilter` (shadow-caster heights)."""
+    from scipy.ndimage import maximum_filter1d
 
-    Four channels in (height_m, albedo, ice fraction, aux; the thermal camera, aux its band
-    radiance): x height_m, y aux (float32 bits), z albedo / 2 and ice fraction (packUnorm2x16,
-    albedo up to 2), w 0. Eight channels in (the optical camera's baked shading: height_m,
-    albedo, ice, lit * mu0, mu0, normal x, y, z): x, z as before, y lit * mu0 and mu0
-    (packUnorm2x16), w the unit normal's x and y (packSnorm2x16; renormalised here after the box
-    average, z follows from the unit length: terrain normals point up).
+    size = 2 * (stride // 2) + 1
+    out = np.asarray(h, np.float32)
+    for axis in (0, 1):
+        out = maximum_filter1d(out, size, axis=axis, mode="nearest")
+    return np.ascontiguousarray(out[::stride, ::stride])
+
+
+def pack_layers(layers: np.ndarray, caster_height_m: np.ndarray | None = None) -> np.ndarray:
+    """(m, m, 4) float layers -> (m, m, 4) uint32 texels read by terrain.vert with one texelFetch.
+
+    x: height_m (float32 bits); y: shadow-caster height_m (float32 bits: the max over the
+    prefilter window, so that a coarse caster keeps its crests and its shadow its length; the
+    height itself at stride 1); z: albedo / 2 and ice fraction (packUnorm2x16; albedo up to 2);
+    w: aux (float32 bits).
     """
-    out = np.zeros(layers.shape[:2] + (4,), dtype=np.uint32)
+    out = np.empty(layers.shape, dtype=np.uint32)
     out[..., 0] = np.ascontiguousarray(layers[..., 0], dtype=np.float32).view(np.uint32)
-    a = _unorm16(layers[..., 1] / 2.0)
-    out[..., 2] = a | (_unorm16(layers[..., 2]) << 16)
-    if layers.shape[2] >= 8:
-        out[..., 1] = _unorm16(layers[..., 3]) | (_unorm16(layers[..., 4]) << 16)
-        nrm = layers[..., 5:8].astype(np.float64)
-        nrm = nrm / np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
-        out[..., 3] = _snorm16(nrm[..., 0]) | (_snorm16(nrm[..., 1]) << 16)
-    else:
-        out[..., 1] = np.ascontiguousarray(layers[..., 3], dtype=np.float32).view(np.uint32)
+    caster = layers[..., 0] if caster_height_m is None else caster_height_m
+    out[..., 1] = np.ascontiguousarray(caster, dtype=np.float32).view(np.uint32)
+    a = np.rint(np.clip(layers[..., 1] / 2.0, 0.0, 1.0) * 65535.0).astype(np.uint32)
+    ice = np.rint(np.clip(layers[..., 2], 0.0, 1.0) * 65535.0).astype(np.uint32)
+    out[..., 2] = a | (ice << 16)
+    out[..., 3] = np.ascontiguousarray(layers[..., 3], dtype=np.float32).view(np.uint32)
     return out
-
-
-def _unorm16(x) -> np.ndarray:
-    return np.rint(np.clip(x, 0.0, 1.0) * 65535.0).astype(np.uint32)
-
-
-def _snorm16(x) -> np.ndarray:
-    return (np.rint(np.clip(x, -1.0, 1.0) * 32767.0).astype(np.int32) & 0xFFFF).astype(np.uint32)
 
 
 def layer_atlas(layers: np.ndarray, max_stride_log2: int) -> tuple[np.ndarray, list[tuple[int, int]]]:
     """The (H, W, 4) uint32 atlas: full grid at (0, 0), prefiltered stride-2^k grids side by side below it."""
     n = layers.shape[0]
-    grids = box_prefilters(layers, [1 << k for k in range(1, max_stride_log2 + 1)])
+    grids = [box_prefilter(layers, 1 << k) for k in range(1, max_stride_log2 + 1)]
     width = max(n, sum(g.shape[1] for g in grids))
     height = n + (grids[0].shape[0] if grids else 0)
-    atlas = np.zeros((height, width, 4), dtype=np.uint32)
+    atlas = np.zeros((height, width, layers.shape[2]), dtype=np.uint32)
     atlas[:n, :n] = pack_layers(layers)
     offsets = [(0, 0)]
     x = 0
     for k, g in enumerate(grids, start=1):
-        atlas[n:n + g.shape[0], x:x + g.shape[1]] = pack_layers(g)
+        atlas[n:n + g.shape[0], x:x + g.shape[1]] = pack_layers(g, max_prefilter(layers[..., 0], 1 << k))
         offsets.append((x, n))
         x += g.shape[1]
     return atlas, offsets
@@ -359,46 +373,14 @@ def level_layers(level, aux=None) -> np.ndarray:
                      (t if aux is None else np.asarray(aux(t), np.float32))], -1)
 
 
-@dataclass(frozen=True)
-class PreparedLevel:
-    """One level ready for upload (numpy only): tiles, index buffer, packed atlas, stride offsets."""
-
-    tiles: LevelTiles
-    indices: np.ndarray
-    atlas: np.ndarray
-    offsets: np.ndarray
-
-
-def prepare_levels(terrain, tile_cells: int = DEFAULT_TILE_CELLS, aux=None, layers=None) -> list[PreparedLevel]:
-    """Everything :class:`TerrainGPU` uploads, computed without a GL context (any thread).
-
-    ``aux``: optional function mapping temperature_K arrays to the fourth layer
-    (the thermal camera passes emissivity * L_band(T)) before prefiltering.
-    ``layers``: optional function (level index, level) -> (n, n, 8) float layers in
-    :func:`pack_layers`' order (the optical camera's baked shading), used instead.
-    """
-    levels = list(terrain.levels)
-    if not levels:
-        raise ValueError("terrain has no levels")
-    out = []
-    for i, (lev, hole) in enumerate(zip(levels, level_holes(levels))):
-        lt, idx = build_level_tiles(lev, hole, tile_cells)
-        lay = level_layers(lev, aux) if layers is None else layers(i, lev)
-        atlas, offsets = layer_atlas(lay, lt.max_stride_log2)
-        del lay
-        out.append(PreparedLevel(lt, idx, atlas, np.array(offsets + [(0, 0)] * (8 - len(offsets)), dtype=np.int32)))
-    return out
-
-
 class TerrainGPU:
     """All levels of a NestedTerrain uploaded into one GL context (see the module text).
 
-    ``prepared``: the levels from :func:`prepare_levels` (computed beforehand, e.g. when the
-    sensor backend is built); otherwise they are prepared here with ``aux`` and ``layers``.
+    ``aux``: optional function mapping temperature_K arrays to the fourth layer
+    (the thermal camera passes emissivity * L_band(T)) before prefiltering.
     """
 
-    def __init__(self, ctx: moderngl.Context, terrain, tile_cells: int = DEFAULT_TILE_CELLS, aux=None,
-                 layers=None, prepared: list[PreparedLevel] | None = None):
+    def __init__(self, ctx: moderngl.Context, terrain, tile_cells: int = DEFAULT_TILE_CELLS, aux=None):
         self.ctx = ctx
         levels = list(terrain.levels)
         if not levels:
@@ -410,11 +392,10 @@ class TerrainGPU:
         self._vaos: dict[tuple[int, int], moderngl.VertexArray] = {}
         self._indirect = None
         self._atlas_offsets = []
-        if prepared is None:
-            prepared = prepare_levels(terrain, tile_cells, aux, layers)
-        for pl in prepared:
-            lt, idx, atlas = pl.tiles, pl.indices, pl.atlas
-            self._atlas_offsets.append(pl.offsets)
+        for lev, hole in zip(levels, level_holes(levels)):
+            lt, idx = build_level_tiles(lev, hole, tile_cells)
+            atlas, offsets = layer_atlas(level_layers(lev, aux), lt.max_stride_log2)
+            self._atlas_offsets.append(np.array(offsets + [(0, 0)] * (8 - len(offsets)), dtype=np.int32))
             tex = ctx.texture((atlas.shape[1], atlas.shape[0]), 4, data=np.ascontiguousarray(atlas).tobytes(),
                               dtype="u4")
             tex.filter = (moderngl.NEAREST, moderngl.NEAREST)
@@ -430,8 +411,7 @@ class TerrainGPU:
         """Draw the selected tiles, finest level first, with a camera.ProgramPair; returns the triangle count.
 
         Tiles that straddle the finer level's square use ``programs.hole`` (per-fragment
-        discard), tiles the grid cannot resolve (``selection.coarse_grid``) ``programs.detail``
-        (hole test and per-fragment detail), all others ``programs.plain``.
+        discard), all others ``programs.plain``.
         """
         triangles = 0
         for i in reversed(range(len(self.tiles))):
@@ -441,9 +421,7 @@ class TerrainGPU:
             hx0, hx1, hy0, hy1 = lt.hole_m
             b = lt.aabb_m[ids]
             straddle = (b[:, 0] < hx1) & (b[:, 1] > hx0) & (b[:, 2] < hy1) & (b[:, 3] > hy0)
-            fine = (np.zeros(ids.size, bool) if selection.coarse_grid is None else selection.coarse_grid[i])
-            for program, sub in ((programs.plain, ~straddle & ~fine), (programs.hole, straddle & ~fine),
-                                 (programs.detail, fine)):
+            for program, sub in ((programs.plain, ~straddle), (programs.hole, straddle)):
                 if sub.any():
                     triangles += self._draw_level(program, i, ids[sub], sl[sub], texture_unit)
         return triangles

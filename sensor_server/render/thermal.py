@@ -34,10 +34,7 @@ from .context import ThreadBoundContext
 from .noise import add_netd_noise, request_rng
 from .terrain_gpu import DEFAULT_TILE_CELLS, TerrainGPU
 
-# [P] 2 x 2 sub-pixel radiance samples: triangles span ~4 output pixels and carry box-averaged
-# vertex radiance, interpolated linearly, so four samples give a pixel's mean radiance but at
-# silhouettes (the sub-pixel stripe test renders at 16 x to check the mixing itself).
-THERMAL_SUPERSAMPLE = 2
+THERMAL_SUPERSAMPLE = 4      # [P] 4 x 4 sub-pixel radiance samples
 UNIT_RADIANCE = "W m-2 sr-1"
 UNIT_TEMPERATURE = "K"
 
@@ -88,7 +85,7 @@ class ThermalRenderer:
         tris = self.gpu.draw(p, sel, texture_unit=0)
         raw = np.frombuffer(self.fbo.read(components=1, dtype="f4"), dtype=np.float32)
         img = box_downsample(gl_rows_to_image(raw.reshape(intr_r.height_px, intr_r.width_px)), self.supersample)
-        return img, RenderStats(tris, view.near_m, view.far_m, time.perf_counter() - t0)
+        return img, RenderStats(tris, 0, view.near_m, view.far_m, time.perf_counter() - t0, 0.0)
 
     def release(self) -> None:
         with self.ctx:

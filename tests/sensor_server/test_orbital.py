@@ -43,7 +43,8 @@ def test_flat_patch_image_matches_the_camera_renderer_within_2_percent():
     s = sun_direction_scene(az, el)
     # The camera at 400 m, looking straight down with a narrow field (off-nadir <= 8.5 deg).
     intr = CameraIntrinsics.from_fov(96, 96, 12.0)
-    r = CameraRenderer(flat, intr, OpticalShading(tuple(s), E_SUN, FILL, detail=False), shadows=True)
+    r = CameraRenderer(flat, intr, OpticalShading(tuple(s), E_SUN, FILL, detail=False), shadows=True,
+                       shadow_map_px=1024)
     T = np.eye(4)
     T[:3, :3] = NADIR
     T[:3, 3] = [0.0, 0.0, 400.0]

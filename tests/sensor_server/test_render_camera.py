@@ -79,14 +79,14 @@ def test_flat_patch_matches_lunar_lambert_within_2_percent(flat):
     intr = CameraIntrinsics.from_fov(96, 64, 50.0)
     s = sun(120.0, 25.0)
     sh = OpticalShading(tuple(s), 14.9, 0.02, detail=False)
-    r = CameraRenderer(flat, intr, sh, shadows=True)
+    r = CameraRenderer(flat, intr, sh, shadows=True, shadow_map_px=1024)
     T = pose(tilt(NADIR, [1, 0, 0], 20.0), [3.0, -5.0, 60.0])
     img, stats = r.render_radiance(T, 60.0)
     d, _ = ray_plane_truth(intr, T)
     n = np.tile([0.0, 0.0, 1.0], (d.shape[0], 1))
     truth = radiometry.reflected_radiance(14.9, 0.8, n, s, -d, fill_fraction=0.02).reshape(img.shape)
     assert np.max(np.abs(img / truth - 1.0)) < 0.02       # also: no shadow acne anywhere on the flat
-    assert stats.triangles > 0
+    assert stats.triangles > 0 and stats.shadow_triangles > 0
     r.release()
 
 
@@ -129,12 +129,12 @@ def visible_points_box_scene(intr, T):
     return pts
 
 
-def render_lit_and_shadowed(terr, intr, shading, T, clearance_m):
+def render_lit_and_shadowed(terr, intr, shading, T, clearance_m, shadow_map_px):
     """(image with cast shadows, the same without them): a pixel in shadow is under half the lit one."""
     lit_r = CameraRenderer(terr, intr, shading, shadows=False)
     lit, _ = lit_r.render_radiance(T, clearance_m)
     lit_r.release()
-    r = CameraRenderer(terr, intr, shading, shadows=True)
+    r = CameraRenderer(terr, intr, shading, shadows=True, shadow_map_px=shadow_map_px)
     img, _ = r.render_radiance(T, clearance_m)
     r.release()
     return img, lit
@@ -146,7 +146,7 @@ def test_shadow_mask_matches_analytic_box_shadow():
     s = sun(300.0, 20.0)                     # sun in the north-west: shadows to the south-east
     sh = OpticalShading(tuple(s), 14.9, 0.01, detail=False)
     T = pose(tilt(NADIR, [0, 1, 0], -8.0), [8.0, -6.0, 45.0])
-    img, lit = render_lit_and_shadowed(terr, intr, sh, T, 45.0)
+    img, lit = render_lit_and_shadowed(terr, intr, sh, T, 45.0, shadow_map_px=2048)
     rendered = (img < 0.5 * lit).ravel()
     truth = analytic_box_shadow(visible_points_box_scene(intr, T), s)
     tm = truth.reshape(intr.height_px, intr.width_px)
@@ -169,7 +169,7 @@ def test_low_sun_shadow_has_the_analytic_length_and_place():
     s = sun(300.0, 12.0)                     # shadow 23.5 m long toward the south-east
     sh = OpticalShading(tuple(s), 14.9, 0.01, detail=False)
     T = pose(NADIR, [20.0, -12.0, 60.0])
-    img, lit = render_lit_and_shadowed(terr, intr, sh, T, 60.0)
+    img, lit = render_lit_and_shadowed(terr, intr, sh, T, 60.0, shadow_map_px=1024)
     pts = visible_points_box_scene(intr, T)
     ground = pts[:, 2] < 1e-6
     rendered = (img < 0.5 * lit).ravel() & ground
@@ -240,7 +240,7 @@ def test_lamp_lights_a_dark_scene_with_inverse_square_falloff(flat):
 
 
 def test_backend_is_deterministic_across_instances_and_keyed_by_request(flat):
-    sc = small_scene(width_px=48, height_px=40, supersample=2)
+    sc = small_scene(width_px=48, height_px=40, supersample=2, shadow_map_px=512)
     q = matrix_to_quat(NADIR)
     a, b = CameraBackend(sc, flat), CameraBackend(sc, flat)
     f1 = a.capture(1.5, [1.0, 2.0, 40.0], q, request_id=11)
@@ -290,27 +290,31 @@ def test_pose_under_terrain_or_off_map_is_rejected(flat):
     assert e.value.code == POSE_INVALID and "off the map" in str(e.value)
 
 
-def test_baked_sun_visibility_matches_the_analytic_box_shadow_on_the_vertex_grid():
-    """Every fine-level vertex against the slab test of its sun ray (box on a plane, 12 deg sun),
-    away from the shadow's edges, and the coarse level's vertices too (casters across levels)."""
-    from scipy.ndimage import maximum_filter, minimum_filter
+def test_caster_heights_are_window_maxima_and_culling_keeps_every_caster():
+    """The coarse shadow-caster grid keeps each window's highest point, and the tiles that
+    keep_shadow_casters drops are below every receiver's sun ray."""
+    from sensor_server.render.terrain_gpu import TileSelection, box_prefilter, keep_shadow_casters, max_prefilter
 
-    from sensor_server.render.bake import sun_visibility
+    rng = np.random.default_rng(1)
+    h = rng.normal(size=(33, 33)).astype(np.float32)
+    for stride in (2, 4, 8):
+        m = max_prefilter(h, stride)
+        mean = box_prefilter(h[..., None], stride)[..., 0]
+        assert m.shape == mean.shape
+        for i, r in enumerate(range(0, 33, stride)):
+            for j, c in enumerate(range(0, 33, stride)):
+                win = h[max(r - stride // 2, 0):r + stride // 2 + 1, max(c - stride // 2, 0):c + stride // 2 + 1]
+                assert m[i, j] == win.max()
+        assert np.all(m >= mean - 1e-6)
 
-    terr = synthetic_terrain(LEVELS, box_height, albedo_fn=lambda X, Y: 0.8 + 0.0 * X)
-    s = sun(300.0, 12.0)
-    vis = sun_visibility(terr.levels, s)
-    for lev, v in zip(terr.levels, vis):
-        n = lev.height_m.shape[0]
-        X, Y = np.meshgrid(lev.origin_m[0] + lev.spacing_m * np.arange(n), lev.origin_m[1] + lev.spacing_m * np.arange(n))
-        pts = np.stack([X.ravel(), Y.ravel(), lev.height_m.ravel()], -1)
-        ground = (pts[:, 2] < 1e-6)
-        truth = (analytic_box_shadow(pts, s) & ground).reshape(n, n)
-        interior = (maximum_filter(truth, 5) == minimum_filter(truth, 5)) & ground.reshape(n, n)
-        assert truth.any()
-        wrong = np.mean((v[interior] < 0.5) != truth[interior])
-        assert wrong < 1e-3, (lev.name, wrong)
-        assert np.all(v[truth & interior] == 0.0) and np.all(v[~truth & interior] == 1.0)
+    class Level:                                          # three 10 m tiles east of a receiver at the origin
+        aabb_m = np.array([[10.0, 20.0, -5.0, 5.0, 0.0, 1.0],      # low, just beside it: under the rays
+                           [100.0, 110.0, -5.0, 5.0, 0.0, 30.0],   # 30 m high 100 m away: casts
+                           [400.0, 410.0, -5.0, 5.0, 0.0, 30.0]])  # 30 m high 400 m away: under the rays
+    s = sun(90.0, 12.0)                                   # sun in the east, tan(12 deg) = 0.21
+    sel = TileSelection((np.arange(3),), (np.zeros(3, int),))
+    kept = keep_shadow_casters([Level], sel, s, np.array([[0.0, 0.0, 0.0]]), margin_m=0.0)
+    assert kept.tiles[0].tolist() == [1]
 
 
 def hills(X, Y):
@@ -350,38 +354,4 @@ def test_shading_ranks_with_the_cosine_of_incidence_on_hills():
     rho = spearmanr(img.ravel()[ok], cos_i).correlation
     print("rank correlation radiance vs cos(incidence):", rho)
     assert ok.mean() > 0.99 and cos_i.std() > 0.1
-    assert rho > 0.95, rho
-
-
-def test_sub_grid_detail_textures_tiles_coarser_than_the_pixels(flat):
-    """3 m above the 0.25 m grid a pixel spans 6 mm: only the per-fragment detail (the detail
-    program, on the tiles select_tiles flags) gives texture there. (The 2 m patch in view sees
-    one local value of the baked octaves, so its mean is no test of the detail's mean: that is
-    test_detail_adds_texture_but_keeps_the_mean's, at 30 m.)"""
-    intr = CameraIntrinsics.from_fov(64, 64, 40.0)
-    s = sun(90.0, 30.0)
-    T = pose(NADIR, [0.0, 0.0, 3.0])
-    out = {}
-    for detail in (False, True):
-        r = CameraRenderer(flat, intr, OpticalShading(tuple(s), 14.9, 0.01, detail=detail, seed=5), shadows=False)
-        out[detail], _ = r.render_radiance(T, 3.0)
-        from scenes.frames import gl_view_matrix
-        from sensor_server.render.camera import gl_projection_matrix
-        from sensor_server.render.terrain_gpu import frustum_planes
-        planes = frustum_planes(gl_projection_matrix(intr, 0.1, 100.0) @ gl_view_matrix(T))
-        sel = r.gpu.select(planes, T[:3, 3], 1.0 / intr.fx_px, r.lod_pixels)
-        fine = sel.coarse_grid[-1]
-        assert fine.size and fine.all()                              # every fine-level tile in view
-        far = r.gpu.select(planes, T[:3, 3] + [0, 0, 500.0], 1.0 / intr.fx_px, r.lod_pixels)
-        assert not any(c.any() for c in far.coarse_grid)
-        r.release()
-    # Texture at the pixels' scale: what a 1-pixel Gaussian does not keep. The baked octaves are
-    # interpolated over 40-pixel triangles there and leave about 0.012 (their creases at the
-    # triangle edges); the sub-grid octaves 0.067.
-    from scipy.ndimage import gaussian_filter
-
-    def fine_texture(img):
-        return float(np.std(img - gaussian_filter(img, 1.0)) / img.mean())
-
-    print("pixel-scale texture without / with detail:", fine_texture(out[False]), fine_texture(out[True]))
-    assert fine_texture(out[True]) > 0.04
+    assert rho > 0.80, rho

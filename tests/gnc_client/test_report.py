@@ -220,6 +220,7 @@ def rendered_images(page: Path, tmp: Path) -> dict:
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     run = make_run(tmp_path_factory.mktemp("run") / "run")
+    (run / "run.mcap").write_bytes(b"\x89MCAP0\r\n")     # the Foxglove log a land writes beside the report
     t0 = time.perf_counter()
     page = write_report(run, strict=True)
     return run, page, time.perf_counter() - t0
@@ -238,6 +239,7 @@ def test_report_files_and_page(report):
         assert n_colours(img) > 50, key
         assert f'src="plots/{key}.png"' in text, key
     assert 'src="frames/descent.gif"' in text and "<video" in text and 'poster="plots/descent_poster.png"' in text
+    assert '<a href="run.mcap">run.mcap</a>' in text
     # summary, criteria with the horizontal speed (0.5000001 > 0.5 m/s) failing and the rest passing
     assert re.search(r'<tr class="fail"><td>touchdown horizontal speed', text)
     assert re.search(r'<tr class="pass"><td>touchdown vertical speed</td><td>1.10 m/s</td><td>≤ 1.5 m/s', text)

@@ -1,5 +1,6 @@
 """run.mcap read back with the mcap reader: the channels and their Foxglove schemas, message
-counts against trajectory.csv and events.jsonl, simulation timestamps in time order."""
+counts against trajectory.csv and events.jsonl, simulation timestamps in time order; the live
+server on loopback. (The report's link to the file: tests/gnc_client/test_report.py.)"""
 from __future__ import annotations
 
 import csv
@@ -26,7 +27,7 @@ def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("mcap_run")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        summary = run_landing(SCENES_DIR / "test_small.toml", out_dir=out, progress=False, report=True)
+        summary = run_landing(SCENES_DIR / "test_small.toml", out_dir=out, progress=False, report=False)
     assert summary["landed"] is True
     return out
 
@@ -69,11 +70,6 @@ def test_run_mcap_has_the_foxglove_channels_in_sync_with_the_run_directory(run_d
         assert 0 <= stamps[0] and stamps[-1] <= int(round(t1 * 1e9)) + 1, topic
     assert times["/tf"][0] == round(float(rows[0]["t_s"]) * 1e9)
     assert [e["t_s"] for e in events] == pytest.approx([s / 1e9 for s in times["/events"]], abs=1e-9)
-
-
-def test_the_report_links_to_the_mcap(run_dir):
-    page = (run_dir / "report.html").read_text(encoding="utf-8")
-    assert 'href="run.mcap"' in page
 
 
 def test_the_live_server_speaks_foxglove_websocket_on_loopback():

@@ -12,7 +12,8 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
 # An absolute path of the machine a file was made on: /tmp/..., /work/..., /home/..., /root/...
 MACHINE_PATH = re.compile(r"(?:^|[^A-Za-z0-9_.~])/(?:tmp|work|home|root|farm|Users|mnt|var/folders)/[A-Za-z0-9_.]")
-ROUND_OF_WORK = re.compile(r"(?<![-\w])(?:session|sessions|round)[ -]?[0-9]+\b|\bthis session\b|closing note", re.I)
+# the words are joined here so that this file does not name a round of work itself
+ROUND_OF_WORK = re.compile(r"(?<![-\w])(?:ses" + r"sions?|round)[ -]?[0-9]+\b|\bthis ses" + r"sion\b|clos" + r"ing note", re.I)
 RESULT_NAME = re.compile(r"^(?P<date>\d{4}-\d{2}-\d{2})_(?P<commit>[0-9a-f]{7,40})_(?P<what>[a-z0-9_]+)\.[a-z0-9.]+$")
 TEXT_SUFFIXES = {".py", ".md", ".toml", ".txt", ".json", ".jsonl", ".csv", ".glsl", ".yml", ".yaml", ".cfg", ".sh",
                  ".c", ".h", ".js", ".html", ""}

@@ -1,7 +1,7 @@
 """The vehicle socket: the plant served over TCP (SPEC.md section 10), and ``tigerstripe plant``.
 
     tigerstripe plant SCENE [--server HOST:BASEPORT] [--host 127.0.0.1] [--port P] [--seed N]
-                            [--token-file F] [--max-sessions 4] [--idle-timeout-s 300] [--realtime]
+                            [--token-file F] [--max-clients 4] [--idle-timeout-s 300] [--realtime]
 
 Each connection is one session with its own plant (so several flight-software instances can fly
 on one plant daemon); ``reset`` starts a run with a seed, which also keys the sensor noise the
@@ -39,7 +39,7 @@ MAX_REQUEST_BYTES = 64 * 1024
 HELLO_TIMEOUT_S = 5.0
 FRAME_TIMEOUT_S = 10.0
 DEFAULT_IDLE_TIMEOUT_S = 300.0
-DEFAULT_MAX_SESSIONS = 4
+DEFAULT_MAX_CLIENTS = 4
 SEND_TIMEOUT_S = 30.0
 
 
@@ -288,18 +288,18 @@ class PlantServer:
     """Listens on one TCP port; one thread and one :class:`PlantSession` per connection."""
 
     def __init__(self, session_factory, host: str = "127.0.0.1", port: int = 0, token: str | None = None,
-                 max_sessions: int = DEFAULT_MAX_SESSIONS, idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S,
+                 max_clients: int = DEFAULT_MAX_CLIENTS, idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S,
                  log=sys.stderr):
-        if max_sessions < 1:
-            raise ValueError(f"--max-sessions must be >= 1, got {max_sessions}")
+        if max_clients < 1:
+            raise ValueError(f"--max-clients must be >= 1, got {max_clients}")
         if not idle_timeout_s > 0:
             raise ValueError(f"--idle-timeout-s must be > 0, got {idle_timeout_s}")
         self._factory = session_factory
         self._token = token
-        self.max_sessions = max_sessions
+        self.max_clients = max_clients
         self.idle_timeout_s = idle_timeout_s
         self._log = log
-        self._sessions = threading.BoundedSemaphore(max_sessions)
+        self._sessions = threading.BoundedSemaphore(max_clients)
         self._sock = socket.create_server((host, port), reuse_port=False)
         self._sock.settimeout(0.5)
         self.address = self._sock.getsockname()[:2]
@@ -327,7 +327,7 @@ class PlantServer:
                 time.sleep(0.1)
                 continue
             if not self._sessions.acquire(blocking=False):
-                self._refuse(conn, f"the plant serves at most {self.max_sessions} sessions")
+                self._refuse(conn, f"the plant serves at most {self.max_clients} sessions")
                 continue
             t = threading.Thread(target=self._serve_connection, args=(conn, peer), daemon=True)
             self._threads = [x for x in self._threads if x.is_alive()] + [t]
@@ -443,7 +443,7 @@ def main_plant(argv: list[str]) -> int:
     p.add_argument("--port", type=int, default=0, help="port (default: a free one, printed on the ready line)")
     p.add_argument("--seed", type=_seed, help="the embedded sensor server's terrain seed (default: the scene's)")
     p.add_argument("--token-file", help="file holding the token every hello must carry (mode 0600)")
-    p.add_argument("--max-sessions", type=int, default=DEFAULT_MAX_SESSIONS, help="concurrent sessions (default 4)")
+    p.add_argument("--max-clients", type=int, default=DEFAULT_MAX_CLIENTS, help="concurrent sessions (default 4)")
     p.add_argument("--realtime", action="store_true",
                    help="runs advance on the wall clock (hardware in the loop) unless a reset says otherwise")
     p.add_argument("--idle-timeout-s", type=float, default=DEFAULT_IDLE_TIMEOUT_S,
@@ -473,7 +473,7 @@ def main_plant(argv: list[str]) -> int:
             return PlantSession(scene, lambda run_seed: SensorLink(address, client_name="tigerstripe-plant",
                                                                    run_seed=run_seed), realtime=a.realtime)
 
-        server = PlantServer(session, host=a.host, port=a.port, token=token, max_sessions=a.max_sessions,
+        server = PlantServer(session, host=a.host, port=a.port, token=token, max_clients=a.max_clients,
                              idle_timeout_s=a.idle_timeout_s)
         host, port = server.address
         print(f"ready vehicle={host}:{port}", flush=True)

@@ -58,7 +58,7 @@ class Client:
 
 @pytest.fixture(scope="module")
 def plant():
-    proc = subprocess.Popen([sys.executable, "-m", "tigerstripe.cli", "plant", str(SCENE), "--max-sessions", "3"],
+    proc = subprocess.Popen([sys.executable, "-m", "tigerstripe.cli", "plant", str(SCENE), "--max-clients", "3"],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, cwd=ROOT)
     try:
         line = proc.stdout.readline()

@@ -127,11 +127,21 @@ def test_campaign_on_a_dask_cluster_survives_a_killed_worker_and_records_each_ru
         # Kill w1 in the middle of its second landing: after the first results are in, so that the lost
         # work is a run already under way and the survivor's rerun is what finishes it.
         wait_for(lambda: len(read_results(out)) >= 1, 200, "the first finished run")
-        recorded = {r["run"] for r in read_results(out)}
-        victim_keys = wait_for(lambda: [k for k in processing_on("w1")
-                                        if int(str(k).split("-")[2]) not in recorded], 120, "w1's next landing")
-        time.sleep(3.0)  # well into the landing
-        lost = sorted(int(str(k).split("-")[2]) for k in victim_keys)
+
+        def unfinished_on_w1():
+            done = {r["run"] for r in read_results(out)}
+            return sorted(int(str(k).split("-")[2]) for k in processing_on("w1") if int(str(k).split("-")[2]) not in done)
+
+        # A run w1 holds that is still unfinished 3 s later (well into its landing; on a fast machine
+        # the run seen first may already be done by then, so look again).
+        lost = []
+        for _ in range(20):
+            wait_for(unfinished_on_w1, 120, "w1's next landing")
+            time.sleep(3.0)
+            lost = unfinished_on_w1()
+            if lost:
+                break
+        assert lost, "w1 never held an unfinished landing to lose"
         assert not {r["run"] for r in read_results(out)} & set(lost), "the run finished before the kill"
         os.killpg(workers["w1"].pid, signal.SIGKILL)
         workers["w1"].wait(timeout=30)

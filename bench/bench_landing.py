@@ -23,7 +23,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gnc_client.loop import run_landing  # noqa: E402
+from gnc_client.run.wiring import run_landing  # noqa: E402
 
 TARGETS_PCT = {"sensor.thermal": 5.0, "record": 2.0}
 NAV_TARGET_PCT = 5.0

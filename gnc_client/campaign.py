@@ -119,7 +119,7 @@ def execute_run(scene_path: str, run_index: int, seed: int, out_dir: str, server
     names it (the path the user gave and the content digest, never an absolute machine path).
     ``token_file`` is read on the worker, so the shared server's token never travels through Dask.
     """
-    from .loop import run_landing  # imported in the worker
+    from .run.wiring import run_landing  # imported in the worker
 
     t0 = time.perf_counter()
     run_dir = Path(out_dir) / "runs" / f"run_{run_index:04d}"

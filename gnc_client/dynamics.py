@@ -329,6 +329,37 @@ class VehicleParams:
         return math.radians(self.attitude_accel_max_deg_per_s2)
 
 
+def nominal_vehicle(lander, heading_scene) -> VehicleParams:
+    """The vehicle as specified by a scene's ``[lander]``: the flight software's model."""
+    return VehicleParams(
+        dry_mass_kg=lander.dry_mass_kg, wet_mass_kg=lander.wet_mass_kg, isp_s=lander.isp_s,
+        thrust_min_N=lander.thrust_min_N, thrust_max_N=lander.thrust_max_N, cant_deg=lander.cant_deg,
+        throttle_time_constant_s=lander.throttle_time_constant_s, misalignment_deg=lander.misalignment_deg,
+        attitude_rate_max_deg_per_s=lander.attitude_rate_max_deg_per_s, heading_scene=heading_scene)
+
+
+#: The handover estimate's attitude sigma (the approach gate's attitude knowledge).
+HANDOVER_ATTITUDE_SIGMA_RAD = math.radians(0.2)
+
+
+def handover_estimate(truth: "TruthState", initial_state, rng: np.random.Generator) -> dict:
+    """The navigation state handed over at the approach gate: the truth plus errors of the scene's
+    ``[initial_state] navigation_*_sigma`` (orbit determination before the descent), drawn in a
+    fixed order (position, velocity, attitude)."""
+    from .attitude import quat_multiply
+
+    sp, sv = initial_state.navigation_position_sigma_m, initial_state.navigation_velocity_sigma_m_per_s
+    sa = HANDOVER_ATTITUDE_SIGMA_RAD
+    p0 = truth.position_m + rng.normal(size=3) * sp
+    v0 = truth.velocity_m_per_s + rng.normal(size=3) * sv
+    dtheta = rng.normal(size=3) * sa
+    angle = float(np.linalg.norm(dtheta))
+    dq = (np.concatenate([[math.cos(angle / 2)], (math.sin(angle / 2) / angle) * dtheta]) if angle > 0
+          else np.array([1.0, 0.0, 0.0, 0.0]))
+    return {"position_m": p0, "velocity_m_per_s": v0, "attitude_wxyz": quat_multiply(truth.attitude_wxyz, dq),
+            "position_sigma_m": float(sp), "velocity_sigma_m_per_s": float(sv), "attitude_sigma_rad": float(sa)}
+
+
 @dataclass(frozen=True)
 class DynamicsParams:
     vehicle: VehicleParams

@@ -87,12 +87,15 @@ class ServerAddress:
 
 
 class EmbeddedServer:
-    """Context manager owning one ``tigerstripe serve`` child process."""
+    """Context manager owning one ``tigerstripe serve`` child process (subclasses: another command)."""
 
     def __init__(self, scene_path: str | Path, start_timeout_s: float = 300.0, log_path: str | Path | None = None,
-                 seed: int | None = None):
+                 seed: int | None = None, base_port: int = 0):
         self.scene_path = str(scene_path)
         self.seed = seed
+        # 0: each socket on a free port (read from the ready line); else consecutive from base_port,
+        # for a child that is handed HOST:BASEPORT (free_port_block)
+        self.base_port = int(base_port)
         self.start_timeout_s = start_timeout_s
         self.log_path = Path(log_path) if log_path else None
         self.process: subprocess.Popen | None = None
@@ -108,11 +111,20 @@ class EmbeddedServer:
     def __exit__(self, *exc) -> None:
         self.stop()
 
-    def start(self) -> ServerAddress:
-        cmd = [sys.executable, "-m", "tigerstripe.cli", "serve", self.scene_path, "--host", "127.0.0.1", "--base-port", "0",
-               "--exit-with-parent"]
+    what = "sensor server"
+
+    def command(self) -> list[str]:
+        cmd = [sys.executable, "-m", "tigerstripe.cli", "serve", self.scene_path, "--host", "127.0.0.1",
+               "--base-port", str(self.base_port), "--exit-with-parent"]
         if self.seed is not None:
             cmd += ["--seed", str(int(self.seed))]
+        return cmd
+
+    def parse_ready(self, line: str):
+        return ServerAddress.parse_ready_line(line)
+
+    def start(self):
+        cmd = self.command()
         env = dict(os.environ)
         env.setdefault("PYTHONUNBUFFERED", "1")
         self.process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
@@ -145,12 +157,12 @@ class EmbeddedServer:
             if self.process.poll() is not None:
                 self._release()
                 raise ServerStartError(
-                    f"sensor server exited with code {self.process.returncode} before ready:\n" + "\n".join(self._stderr_tail))
+                    f"{self.what} exited with code {self.process.returncode} before ready:\n" + "\n".join(self._stderr_tail))
             if time.monotonic() > deadline:
                 self.stop()
-                raise ServerStartError(f"sensor server not ready after {self.start_timeout_s:.0f} s")
+                raise ServerStartError(f"{self.what} not ready after {self.start_timeout_s:.0f} s")
             time.sleep(0.05)
-        self.address = ServerAddress.parse_ready_line(ready[0])
+        self.address = self.parse_ready(ready[0])
         return self.address
 
     def stop(self, timeout_s: float = 10.0) -> None:
@@ -180,3 +192,28 @@ class EmbeddedServer:
         if self._log is not None:
             self._log.close()
             self._log = None
+
+
+class EmbeddedPlant(EmbeddedServer):
+    """One ``tigerstripe plant`` child process on a running sensor server; ``start()`` returns
+    ``(host, port)`` of its vehicle socket. ``extra_args``: more of its command-line options."""
+
+    what = "plant"
+
+    def __init__(self, scene_path: str | Path, server: ServerAddress, extra_args=(), **kwargs):
+        super().__init__(scene_path, **kwargs)
+        self.server = server
+        self.extra_args = [str(a) for a in extra_args]
+
+    def command(self) -> list[str]:
+        host, port = self.server.endpoints["camera"]
+        return [sys.executable, "-m", "tigerstripe.cli", "plant", self.scene_path, "--server", f"{host}:{port}",
+                "--host", "127.0.0.1", "--port", "0", "--max-clients", "1", *self.extra_args]
+
+    def parse_ready(self, line: str):
+        parts = line.strip().split()
+        name, _, hostport = parts[1].partition("=") if len(parts) == 2 else ("", "", "")
+        host, _, port = hostport.rpartition(":")
+        if name != "vehicle" or not host or not port.isdigit():
+            raise ValueError(f"not a plant ready line: {line!r}")
+        return host, int(port)

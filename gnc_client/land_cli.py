@@ -67,6 +67,9 @@ def main_land(argv: list[str]) -> int:
     p.add_argument("--no-mcap", action="store_true", help="do not write run.mcap (the Foxglove log)")
     p.add_argument("--live", type=_port, metavar="PORT",
                    help="serve the Foxglove channels on ws://127.0.0.1:PORT while the landing flies (0: a free port)")
+    p.add_argument("--plant-process", action="store_true",
+                   help="run the plant as a child 'tigerstripe plant' and fly it over its vehicle socket "
+                        "(the same trajectory.csv as the default in-process plant)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     from scenes.schema import load_scene
@@ -80,12 +83,13 @@ def main_land(argv: list[str]) -> int:
             token = Path(a.token_file).read_text(encoding="utf-8").strip()
         except OSError as exc:
             raise ValueError(f"--token-file {a.token_file}: cannot read: {exc}") from None
-    from .loop import run_landing
+    from .run.wiring import run_landing
 
     _terminate_cleanly()
     summary = run_landing(scene.source_path, seed=seed, out_dir=out, server=a.server, target_xy_m=a.target,
                           realtime=a.realtime, progress=not a.quiet, report=not a.no_report, token=token,
-                          mcap=not a.no_mcap, live_port=a.live)
+                          mcap=not a.no_mcap, live_port=a.live, plant_process=a.plant_process,
+                          token_file=a.token_file)
     keys = ("landed", "success", "landing_error_m", "touchdown_on_hazard", "fuel_used_kg",
             "nav_position_error_at_touchdown_m", "retargets", "sim_time_s", "wall_time_s", "failure_reason")
     print(json.dumps({k: summary.get(k) for k in keys}, default=str))

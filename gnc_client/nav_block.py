@@ -127,22 +127,28 @@ class NavigationBlock:
     @classmethod
     def create(cls, scene: Scene, truth: TruthState, gravity: GravityModel, T_body_sensor: dict, models: dict,
                rng: np.random.Generator) -> "NavigationBlock":
-        ini = scene.initial_state
-        nav_cfg = scene.navigation
-        sp, sv = ini.navigation_position_sigma_m, ini.navigation_velocity_sigma_m_per_s
-        sa = math.radians(0.2)
-        p0 = truth.position_m + rng.normal(size=3) * sp
-        v0 = truth.velocity_m_per_s + rng.normal(size=3) * sv
-        dtheta = rng.normal(size=3) * sa
-        angle = float(np.linalg.norm(dtheta))
-        dq = np.concatenate([[math.cos(angle / 2)], (math.sin(angle / 2) / angle) * dtheta]) if angle > 0 else \
-            np.array([1.0, 0, 0, 0])
-        from scenes.frames import quat_multiply
+        """From a truth state dispersed by the scene's ``navigation_*_sigma`` (offline tools and tests;
+        a flight takes the plant's handover, :meth:`from_handover`)."""
+        from .dynamics import handover_estimate
 
-        q0 = quat_multiply(truth.attitude_wxyz, dq)
+        handover = handover_estimate(truth, scene.initial_state, rng)
+        return cls.from_handover(scene, truth.t_s, handover, gravity, T_body_sensor, models)
+
+    @classmethod
+    def from_handover(cls, scene: Scene, t_s: float, handover: dict, gravity: GravityModel, T_body_sensor: dict,
+                      models: dict) -> "NavigationBlock":
+        """From the estimate handed over at the approach gate (the vehicle socket's reset reply:
+        position, velocity, attitude and their sigmas), the scene's navigation settings and the
+        sensors' models (intrinsics as the server announced them)."""
+        nav_cfg = scene.navigation
+        p0 = np.asarray(handover["position_m"], float)
+        v0 = np.asarray(handover["velocity_m_per_s"], float)
+        q0 = np.asarray(handover["attitude_wxyz"], float)
+        sp, sv = float(handover["position_sigma_m"]), float(handover["velocity_sigma_m_per_s"])
+        sa = float(handover["attitude_sigma_rad"])
         imu = ImuParams.from_scene(scene.sensors.imu)
         state = E.initial_state(
-            truth.t_s, p0, v0, q0, sigma_position_m=max(sp, 0.1), sigma_velocity_m_per_s=max(sv, 0.01),
+            t_s, p0, v0, q0, sigma_position_m=max(sp, 0.1), sigma_velocity_m_per_s=max(sv, 0.01),
             sigma_attitude_rad=sa, sigma_accel_bias_m_per_s2=max(imu.accel_bias_sigma_m_per_s2, 1e-6),
             sigma_gyro_bias_rad_per_s=max(imu.gyro_bias_sigma_rad_per_s, 1e-8))
         # The filter's noise is the IMU's, floored so that an ideal IMU does not make it overconfident.

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,7 +31,7 @@ from scenes.schema import Scene
 from scenes.seeding import subsystem_rng
 
 from ..client import RemoteError
-from ..dynamics import (DynamicsParams, GravityModel, TruthState, attitude_rate_toward_rad_per_s,
+from ..dynamics import (DynamicsParams, GravityModel, TruthState, attitude_rate_toward_rad_per_s, handover_estimate,
                         body_rate_command_limited_rad_per_s, gravitational_acceleration_m_per_s2,
                         mean_thrust_over_step_N, rk4_step, sensor_motion)
 from ..dynamics import T_scene_sensor as truth_T_scene_sensor
@@ -38,12 +39,11 @@ from ..imu import Imu, ImuParams
 from ..star_tracker import StarTracker, StarTrackerParams
 from .score import touchdown_truth, verdict
 from .sensor_link import CAPTURE_SENSORS
+from .truth_log import truth_row
 from .vehicle import draw_vehicle, nominal_vehicle
 
 #: Longest step one command may ask for: bounds the reply (IMU samples and frames) of one step.
 MAX_STEP_S = 10.0
-#: Handover estimate's attitude sigma (the approach gate's attitude knowledge).
-HANDOVER_ATTITUDE_SIGMA_RAD = math.radians(0.2)
 
 
 class PlantError(ValueError):
@@ -131,9 +131,12 @@ class Plant:
     and the hazard truth for contact and scoring).
     """
 
-    def __init__(self, scene: Scene, link, target_xy_m=None):
+    def __init__(self, scene: Scene, link, target_xy_m=None, truth_log=None):
         self.scene = scene
         self.link = link
+        # the run's records (gnc_client.truth.truth_log.TruthLog): one row per tick; None keeps none
+        self.truth_log = truth_log
+        self.block_wall_s: dict[str, float] = {}     # wall time per block (truth, imu, sensor.*)
         self.meta = link.truth.scene()
         s = scene
         self.nominal_target_m = np.asarray(self.meta["target_m"], dtype=float)
@@ -194,28 +197,13 @@ class Plant:
         self.failure_reason: str | None = None
         self._fuel_out = False
         self._alt = (None, math.nan)
-        handover = self._handover_estimate(subsystem_rng(self.seed, "navigation.init"))
+        if self.truth_log is not None:
+            self.truth_log.start()
+            self.truth_log.append(truth_row(self._truth, self.true_altitude_m()))
+        handover = handover_estimate(self._truth, s.initial_state, subsystem_rng(self.seed, "navigation.init"))
         frames = self._frames_due(force=True)
         return {"t_s": self._truth.t_s, "seed": self.seed, "handover": handover, "frames": frames,
                 "nominal_target_m": self.nominal_target_m.copy(), "heading_scene": np.asarray(self.heading_scene)}
-
-    def _handover_estimate(self, rng: np.random.Generator) -> dict:
-        """The navigation state handed over at the approach gate: the truth plus the scene's
-        ``navigation_*_sigma`` errors (orbit determination before the descent)."""
-        from scenes.frames import quat_multiply
-
-        ini = self.scene.initial_state
-        sp, sv, sa = ini.navigation_position_sigma_m, ini.navigation_velocity_sigma_m_per_s, HANDOVER_ATTITUDE_SIGMA_RAD
-        t = self._truth
-        p0 = t.position_m + rng.normal(size=3) * sp
-        v0 = t.velocity_m_per_s + rng.normal(size=3) * sv
-        dtheta = rng.normal(size=3) * sa
-        angle = float(np.linalg.norm(dtheta))
-        dq = (np.concatenate([[math.cos(angle / 2)], (math.sin(angle / 2) / angle) * dtheta]) if angle > 0
-              else np.array([1.0, 0.0, 0.0, 0.0]))
-        q0 = quat_multiply(t.attitude_wxyz, dq)
-        return {"position_m": p0, "velocity_m_per_s": v0, "attitude_wxyz": q0, "position_sigma_m": float(sp),
-                "velocity_sigma_m_per_s": float(sv), "attitude_sigma_rad": float(sa)}
 
     def _require_running(self, what: str) -> None:
         if self._truth is None:
@@ -237,8 +225,10 @@ class Plant:
             before = self._truth
             thrust_scene_N, omega = self._actuation(before, cmd)
             on = cmd.thrust_N > 0.0
+            t0 = time.perf_counter()
             self._truth = rk4_step(before, thrust_scene_N, self.dt_s, self.params, engine_on=on,
                                    body_rate_rad_per_s=omega)
+            t1 = time.perf_counter()
             if on and before.mass_kg <= self.vehicle.dry_mass_kg and not self._fuel_out:
                 self._fuel_out = True
                 events.append({"t_s": self._truth.t_s, "kind": "engine", "reason": "fuel exhausted: the engine is out"})
@@ -248,17 +238,25 @@ class Plant:
                 t_imu.append(self._truth.t_s - (n_imu - 1 - k) * period)
                 dv.append(np.asarray(sample.specific_force_m_per_s2, dtype=float) * period)
                 dth.append(np.asarray(sample.angular_rate_rad_per_s, dtype=float) * period)
+            self._add_wall("truth", t1 - t0)
+            self._add_wall("imu", time.perf_counter() - t1)
             t = self._truth.t_s
             if self.star_tracker is not None and self.star_tracker.due(t):
                 st = self.star_tracker.sample(t, self._truth.attitude_wxyz, self.sun_direction_scene)
                 stars.append((st.t_s, st.attitude_wxyz, st.reason))
             frames += self._frames_due()
-            if self._contact_or_end():
+            ended = self._contact_or_end()
+            if self.truth_log is not None:
+                self.truth_log.append(truth_row(self._truth, self.true_altitude_m()))
+            if ended:
                 break
         return StepResult(t_s=self._truth.t_s, imu_t_s=np.asarray(t_imu, dtype=float),
                           imu_delta_v_body_m_per_s=np.asarray(dv, dtype=float).reshape(-1, 3),
                           imu_delta_angle_body_rad=np.asarray(dth, dtype=float).reshape(-1, 3),
                           star_tracker=stars, frames=frames, contact=self.landed, landed=self.landed, events=events)
+
+    def _add_wall(self, block: str, seconds: float) -> None:
+        self.block_wall_s[block] = self.block_wall_s.get(block, 0.0) + seconds
 
     def _ticks(self, duration_s: float) -> int:
         if isinstance(duration_s, bool) or not isinstance(duration_s, (int, float)) or not math.isfinite(duration_s):
@@ -329,8 +327,10 @@ class Plant:
                 continue
             self.next_capture_t_s[name] = t + 1.0 / sensor.rate_hz
             scanning = name == "lidar" and sensor.mode == "scan"
+            t0 = time.perf_counter()
             try:
                 out.append((name, self._take(name, self.T_body_sensor[name], scanning), None, t))
+                self._add_wall(f"sensor.{name}", time.perf_counter() - t0)
             except RemoteError as exc:
                 out.append((name, None, f"server error {exc.code}: {exc.message}", t))
         return out

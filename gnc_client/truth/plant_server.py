@@ -68,13 +68,14 @@ class PlantSession:
     whose hellos carry ``run_seed`` (None: the session's first link, for the models and the scene).
     """
 
-    def __init__(self, scene: Scene, link_factory, target_xy_m=None, realtime: bool = False):
+    def __init__(self, scene: Scene, link_factory, target_xy_m=None, realtime: bool = False, truth_log=None):
         self.scene = scene
+        self.truth_log = truth_log      # the runs' truth rows (gnc_client.truth.truth_log), for the records
         self.default_realtime = bool(realtime)      # for a reset that does not say
         self._link_factory = link_factory
         self._link = link_factory(None)
         self._target_xy_m = target_xy_m
-        self.plant = Plant(scene, self._link, target_xy_m=target_xy_m)
+        self.plant = Plant(scene, self._link, target_xy_m=target_xy_m, truth_log=truth_log)
         self._model = self._static_model()
         # Real time (SPEC.md 11.8): the socket adapter sets ``push`` to send unasked messages;
         # the ticker thread steps the plant on the wall clock with the latest command.
@@ -136,6 +137,10 @@ class PlantSession:
                              "sigma_cross_boresight_rad": math.radians(st.sigma_cross_boresight_arcsec / 3600.0),
                              "sigma_roll_rad": math.radians(st.sigma_roll_arcsec / 3600.0)},
             "sensors": sensors,
+            # the orbital knowledge of the site: the mapped extent, the plume sources, the sun (ephemeris)
+            "terrain_extent_m": [float(x) for x in p.meta["extent_m"]],
+            "plume_sources_m": [[float(x) for x in q] for q in (p.meta.get("plume_sources_m") or [])],
+            "sun_direction_scene": [float(x) for x in p.sun_direction_scene],
         }
 
     # ------------------------------------------------------------------ requests
@@ -178,7 +183,7 @@ class PlantSession:
         # a new run: the sensor server keys this run's noise by its seed
         self._link.close()
         self._link = self._link_factory(seed)
-        self.plant = Plant(self.scene, self._link, target_xy_m=self._target_xy_m)
+        self.plant = Plant(self.scene, self._link, target_xy_m=self._target_xy_m, truth_log=self.truth_log)
         out = self.plant.reset(seed)
         h = out["handover"]
         handover = {"position_m": [float(x) for x in h["position_m"]],
@@ -354,6 +359,8 @@ class PlantServer:
             conn.close()
 
     def _serve_connection(self, conn: socket.socket, peer) -> None:
+        # small replies in lockstep: without this, delayed ACKs hold each step's reply ~40 ms
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         session = None
         c = Connection(Role.SERVER, sensor=VEHICLE_SOCKET, token=self._token, max_frame_bytes=MAX_REQUEST_BYTES)
         send_lock = threading.Lock()     # replies and real-time pushes share the socket
@@ -432,7 +439,7 @@ def _send(conn: socket.socket, c: Connection, msg) -> None:
 # ---------------------------------------------------------------------- the command
 def main_plant(argv: list[str]) -> int:
     from ..embedded_server import EmbeddedServer, ServerAddress
-    from ..land_cli import _seed, _terminate_cleanly
+    from ..land_cli import _seed, _target, _terminate_cleanly
     from .sensor_link import SensorLink
 
     p = argparse.ArgumentParser(prog="tigerstripe plant", description="Serve the vehicle socket: the truth side "
@@ -448,13 +455,20 @@ def main_plant(argv: list[str]) -> int:
                    help="runs advance on the wall clock (hardware in the loop) unless a reset says otherwise")
     p.add_argument("--idle-timeout-s", type=float, default=DEFAULT_IDLE_TIMEOUT_S,
                    help="close a session idle this long (default 300)")
+    p.add_argument("--target", type=_target, help="nominal target X,Y in the scene frame [m] instead of the scene's")
+    p.add_argument("--server-token-file", help="file holding the --server's token (mode 0600)")
+    p.add_argument("--truth-log", help="write each run's true state, one float64 row per tick "
+                   "(gnc_client/truth/truth_log.py), to this file for the records; needs --max-clients 1")
     a = p.parse_args(argv)
     from protocol.tokens import read_token_file
     from scenes.schema import load_scene, replace_seed
 
     if not 0 <= a.port <= 65535:
         raise ValueError(f"--port must be in [0, 65535], got {a.port}")
+    if a.truth_log and a.max_clients != 1:
+        raise ValueError(f"--truth-log records one session's runs: it needs --max-clients 1, got {a.max_clients}")
     token = read_token_file(a.token_file) if a.token_file else None
+    server_token = read_token_file(a.server_token_file) if a.server_token_file else None
     if a.host not in ("127.0.0.1", "localhost", "::1") and token is None:
         raise ValueError(f"--host {a.host}: a non-loopback address needs --token-file")
     scene = load_scene(a.scene)
@@ -468,10 +482,14 @@ def main_plant(argv: list[str]) -> int:
         embedded = EmbeddedServer(scene.source_path, seed=scene.seed)
         address = embedded.start()
     server = None
+    from .truth_log import TruthLog
+
+    truth_log = TruthLog(a.truth_log) if a.truth_log else None
     try:
         def session():
-            return PlantSession(scene, lambda run_seed: SensorLink(address, client_name="tigerstripe-plant",
-                                                                   run_seed=run_seed), realtime=a.realtime)
+            return PlantSession(scene, lambda run_seed: SensorLink(address, token=server_token,
+                                                                   client_name="tigerstripe-plant", run_seed=run_seed),
+                                target_xy_m=a.target, realtime=a.realtime, truth_log=truth_log)
 
         server = PlantServer(session, host=a.host, port=a.port, token=token, max_clients=a.max_clients,
                              idle_timeout_s=a.idle_timeout_s)
@@ -483,6 +501,8 @@ def main_plant(argv: list[str]) -> int:
     finally:
         if server is not None:
             server.stop()
+        if truth_log is not None:
+            truth_log.close()
         if embedded is not None:
             embedded.stop()
     return 0

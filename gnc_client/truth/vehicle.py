@@ -15,7 +15,7 @@ import numpy as np
 
 from scenes.frames import axis_angle_to_quat, quat_to_matrix
 
-from ..dynamics import VehicleParams
+from ..dynamics import VehicleParams, nominal_vehicle  # noqa: F401  (nominal_vehicle: the model drawn from)
 
 
 @dataclass(frozen=True)
@@ -24,15 +24,6 @@ class VehicleDraw:
 
     vehicle: VehicleParams
     mount_rotation: dict            # sensor name -> 3x3 rotation applied to the nominal mount
-
-
-def nominal_vehicle(lander, heading_scene) -> VehicleParams:
-    """The vehicle as specified by a scene's ``[lander]``: the flight software's model."""
-    return VehicleParams(
-        dry_mass_kg=lander.dry_mass_kg, wet_mass_kg=lander.wet_mass_kg, isp_s=lander.isp_s,
-        thrust_min_N=lander.thrust_min_N, thrust_max_N=lander.thrust_max_N, cant_deg=lander.cant_deg,
-        throttle_time_constant_s=lander.throttle_time_constant_s, misalignment_deg=lander.misalignment_deg,
-        attitude_rate_max_deg_per_s=lander.attitude_rate_max_deg_per_s, heading_scene=heading_scene)
 
 
 def draw_vehicle(nominal: VehicleParams, dispersion, rng: np.random.Generator,

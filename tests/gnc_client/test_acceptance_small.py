@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from gnc_client.loop import run_landing
+from gnc_client.run.wiring import run_landing
 from scenes.schema import SCENES_DIR, load_scene
 
 SCENE = SCENES_DIR / "hazard_at_target.toml"

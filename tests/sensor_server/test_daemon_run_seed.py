@@ -84,7 +84,7 @@ def test_capture_noise_follows_the_run_seed(served):
 
 def test_a_landing_link_sends_its_run_seed_in_every_hello():
     from gnc_client.embedded_server import ServerAddress
-    from gnc_client.loop import SensorLink
+    from gnc_client.truth.sensor_link import SensorLink
     from test_daemon_fakes import LockedIO, make_backends
 
     log = LockedIO()

@@ -10,7 +10,7 @@ import warnings
 import pytest
 from mcap.reader import make_reader
 
-from gnc_client.loop import run_landing
+from gnc_client.run.wiring import run_landing
 from scenes.schema import SCENES_DIR
 
 SCHEMAS = {

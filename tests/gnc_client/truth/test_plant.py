@@ -158,28 +158,36 @@ def test_the_engine_gain_scales_the_thrust_the_vehicle_produces():
 
 
 def test_the_flight_software_flies_a_vehicle_it_does_not_know(sensor_server):
-    from gnc_client.loop import LandingSimulation
+    from gnc_client.client import TruthClient
+    from gnc_client.recorder import RunRecorder
+    from gnc_client.run.landing import LandingRun
+    from gnc_client.run.wiring import in_process_plant
 
     scene = dispersed_scene(wet_mass_sigma_kg=20.0, thrust_scale_sigma=0.02, isp_sigma_s=5.0)
-    link = SensorLink(sensor_server)
+    vehicle, feed, blocks = in_process_plant(scene, sensor_server)
+    truth = TruthClient.connect(*sensor_server.endpoints["truth"], "test")
     try:
-        sim = LandingSimulation(scene, link, seed=3)
-        sim.reset()
-        assert sim.truth_vehicle != sim.vehicle
-        assert sim.vehicle.wet_mass_kg == scene.lander.wet_mass_kg           # the software's model
-        assert sim.state.truth.mass_kg == sim.truth_vehicle.wet_mass_kg      # the real vehicle
-        assert sim.state.mass_estimate_kg == sim.vehicle.wet_mass_kg
-        assert sim.controller.vehicle is sim.vehicle and sim.dynamics.params.vehicle is sim.truth_vehicle
+        run = LandingRun(scene, vehicle, feed, truth, RunRecorder(None), plant_blocks=blocks)
+        run.reset(3)
+        plant, fsw = vehicle._session.plant, run.fsw
+        assert plant.vehicle != fsw.nominal
+        assert fsw.nominal.wet_mass_kg == scene.lander.wet_mass_kg           # the software's model
+        assert plant.truth.mass_kg == plant.vehicle.wet_mass_kg               # the real vehicle
+        assert fsw.state.mass_estimate_kg == fsw.nominal.wet_mass_kg
+        assert fsw.controller.vehicle is fsw.nominal and plant.params.vehicle is plant.vehicle
+        run.step()
+        assert feed.all_rows()[-1][14] == plant.truth.mass_kg != fsw.state.mass_estimate_kg
     finally:
-        link.close()
+        vehicle.close()
+        truth.close()
 
 
 # ---------------------------------------------------------------------- import rules
 TRUTH = ROOT / "gnc_client" / "truth"
-FLIGHT_MODULES = ("gnc_client.navigation", "gnc_client.hazard", "gnc_client.guidance", "gnc_client.control",
-                  "gnc_client.nav_block", "gnc_client.vehicle_client")
-FLIGHT_FILES = [ROOT / "gnc_client" / p for p in ("navigation", "hazard", "guidance", "control.py", "nav_block.py",
-                                                   "vehicle_client.py")]
+FLIGHT_MODULES = ("gnc_client.flight", "gnc_client.navigation", "gnc_client.hazard", "gnc_client.guidance",
+                  "gnc_client.control", "gnc_client.nav_block", "gnc_client.vehicle_client")
+FLIGHT_FILES = [ROOT / "gnc_client" / p for p in ("flight", "navigation", "hazard", "guidance", "control.py",
+                                                   "nav_block.py", "vehicle_client.py")]
 
 
 def imported_modules(path: Path, package: str) -> set[str]:

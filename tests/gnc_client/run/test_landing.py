@@ -1,7 +1,8 @@
-"""The closed loop as a Gymnasium-style simulation: seeded reset/step, determinism checker.
+"""One landing as a Gymnasium-style simulation: the reference flight software on the plant,
+seeded reset/step, a determinism check, the HDA's gimballed sensing, the star tracker.
 
-The real sensor server (terrain, EGL rendering, open3d Lidar) serves the loop
-over loopback sockets; only the number of ticks is cut to keep this fast.
+The real sensor server (terrain, EGL rendering, open3d Lidar) serves the plant over loopback
+sockets; only the number of ticks is cut to keep this fast.
 """
 from __future__ import annotations
 
@@ -10,9 +11,15 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gnc_client.embedded_server import ServerAddress
 from gnc_client import hazard as hda
-from gnc_client.loop import LandingSimulation, SensorLink, hda_dither_offsets_rad, touchdown_truth
+from gnc_client.client import TruthClient
+from gnc_client.embedded_server import ServerAddress
+from gnc_client.flight.hda_cycle import hda_dither_offsets_rad
+from gnc_client.flight.software import plan_overran
+from gnc_client.recorder import RunRecorder
+from gnc_client.run.landing import LandingRun
+from gnc_client.run.wiring import in_process_plant
+from gnc_client.truth.score import touchdown_truth
 from scenes.schema import SCENES_DIR, load_scene
 from sensor_server.app import build_backends
 from sensor_server.daemon import start_in_thread
@@ -30,87 +37,108 @@ def server():
         daemon.stop()
 
 
+class Landing:
+    """A LandingRun on an in-process plant; closes its links on exit. ``rows``: the
+    trajectory rows (truth and estimate) as recorded."""
+
+    def __init__(self, address, scene=None, realtime=False, vehicle_model=None):
+        self.address = address
+        self.scene = scene or load_scene(SCENE)
+        self.realtime = realtime
+        self.vehicle_model = vehicle_model
+
+    def __enter__(self) -> LandingRun:
+        vehicle, feed, blocks = in_process_plant(self.scene, self.address)
+        if self.vehicle_model is not None:
+            vehicle.model = self.vehicle_model(vehicle.model)
+        host, port = self.address.endpoints["truth"]
+        self.truth = TruthClient.connect(host, port, "test")
+        recorder = RunRecorder(None)
+        recorder.rows = []
+        recorder.row = recorder.rows.append
+        self.vehicle = vehicle
+        return LandingRun(self.scene, vehicle, feed, self.truth, recorder, realtime=self.realtime, plant_blocks=blocks)
+
+    def __exit__(self, *exc):
+        self.vehicle.close()
+        self.truth.close()
+
+
 def fly(address, seed, ticks=TICKS):
-    link = SensorLink(address)
-    try:
-        sim = LandingSimulation(load_scene(SCENE), link, seed=seed)
-        obs = [sim.reset()]
+    with Landing(address) as run:
+        obs = [run.reset(seed)]
         for _ in range(ticks):
-            obs.append(sim.step())
-        return obs, sim
-    finally:
-        link.close()
+            obs.append(run.step())
+        return obs, run
 
 
 def stack(obs, key):
     return np.array([o[key] for o in obs])
 
 
+def rows(run, key):
+    return np.array([r[key] for r in run.recorder.rows])
+
+
 def test_same_seed_gives_identical_runs_and_another_seed_does_not(server):
-    a, sim_a = fly(server, seed=11)
-    b, _ = fly(server, seed=11)
-    c, _ = fly(server, seed=12)
-    for key in ("truth_position_m", "truth_velocity_m_per_s", "estimate_position_m", "estimate_velocity_m_per_s",
-                "mass_kg", "t_s"):
+    a, run_a = fly(server, seed=11)
+    b, run_b = fly(server, seed=11)
+    c, run_c = fly(server, seed=12)
+    for key in ("estimate_position_m", "estimate_velocity_m_per_s", "mass_estimate_kg", "t_s"):
         np.testing.assert_array_equal(stack(a, key), stack(b, key), err_msg=key)
-    assert not np.array_equal(stack(a, "truth_position_m"), stack(c, "truth_position_m"))
+    for key in ("x_m", "y_m", "z_m", "vz_m_per_s", "mass_kg", "est_x_m", "nees"):
+        np.testing.assert_array_equal(rows(run_a, key), rows(run_b, key), err_msg=key)
+    assert not np.array_equal(rows(run_a, "x_m"), rows(run_c, "x_m"))
     # The run moved: the plan exists and the lander descends under control.
-    assert sim_a.state.replans >= 1
-    assert a[-1]["truth_position_m"][2] < a[0]["truth_position_m"][2]
-    assert a[-1]["t_s"] == pytest.approx(TICKS * sim_a.dt_s)
+    assert run_a.fsw.state.replans >= 1
+    assert rows(run_a, "z_m")[-1] < rows(run_a, "z_m")[0]
+    assert a[-1]["t_s"] == pytest.approx(TICKS * run_a.dt_s)
+    assert len(run_a.recorder.rows) == TICKS
 
 
 def test_step_after_done_is_refused_and_touchdown_truth_reads_the_ground(server):
-    link = SensorLink(server)
-    try:
-        sim = LandingSimulation(load_scene(SCENE), link, seed=3)
-        sim.reset()
-        sim.state.done = True
+    landing = Landing(server)
+    with landing as run:
+        run.reset(3)
+        run.done = True
         with pytest.raises(RuntimeError, match="reset"):
-            sim.step()
-        td = touchdown_truth(link.truth, np.array([5.0, 10.0, 0.0]), 2.0)
+            run.step()
+        td = touchdown_truth(landing.truth, np.array([5.0, 10.0, 0.0]), 2.0)
         assert td is not None and 0.0 <= td["slope_rad"] < 1.0
-    finally:
-        link.close()
 
 
 def test_realtime_paces_the_loop_to_the_wall_clock(server):
     import time
 
-    link = SensorLink(server)
-    try:
-        sim = LandingSimulation(load_scene(SCENE), link, seed=5, realtime=True)
-        sim.reset()
+    with Landing(server, realtime=True) as run:
+        run.reset(5)
         t0 = time.perf_counter()
         for _ in range(15):
-            sim.step()
+            run.step()
         wall = time.perf_counter() - t0
-        sim_s = 15 * sim.dt_s
+        sim_s = 15 * run.dt_s
         # Never faster than real time.
         assert wall >= 0.95 * sim_s
         # A tick that overruns its dt is counted as a deadline miss and logged: one tick is made slow.
-        misses_before = sim.state.deadline_misses
+        misses_before = run.deadline_misses
         events = []
-        sim.event = lambda kind, **fields: events.append((kind, fields))
-        follow = sim._follow_site
+        run.fsw.event = lambda kind, **fields: events.append((kind, fields))
+        follow = run.fsw._follow_site
 
         def slow_follow():
             follow()
-            time.sleep(1.5 * sim.dt_s)
+            time.sleep(1.5 * run.dt_s)
 
-        sim._follow_site = slow_follow
-        sim.step()
-        sim._follow_site = follow
-        assert sim.state.deadline_misses == misses_before + 1
+        run.fsw._follow_site = slow_follow
+        run.step()
+        run.fsw._follow_site = follow
+        assert run.deadline_misses == misses_before + 1
         misses = [f for k, f in events if k == "deadline_miss"]
-        assert len(misses) == 1 and misses[0]["tick_wall_s"] > misses[0]["dt_s"] == pytest.approx(sim.dt_s)
-        assert sim.summary()["deadline_misses"] == sim.state.deadline_misses
-    finally:
-        link.close()
+        assert len(misses) == 1 and misses[0]["tick_wall_s"] > misses[0]["dt_s"] == pytest.approx(run.dt_s)
+        assert run.summary()["deadline_misses"] == run.deadline_misses
 
 
 def test_plan_overran_flags_only_far_longer_plans():
-    from gnc_client.loop import plan_overran
     assert plan_overran(399.6, 11.0)          # default scene, campaign run 3: 44 m up, behind the plan
     assert not plan_overran(25.0, 11.0)       # a re-plan a little longer than what was left
     assert not plan_overran(30.0, 5.0)        # under 30 s more
@@ -138,18 +166,15 @@ def test_hda_mosaic_fills_the_footprint_cells_a_single_scan_misses(server):
     filled = {}
     for k_max in (1, 3):
         sc = dataclasses.replace(scene, hda=dataclasses.replace(scene.hda, scan_dither_max=k_max))
-        link = SensorLink(server)
-        try:
-            sim = LandingSimulation(sc, link, seed=5)
-            sim.reset()
-            sim._hda_scans.clear()
-            sim._hda_scan(sim.nav.estimate())
-            cloud = sim._hda_scans[-1]
-            grid = hda.GridSpec.centred(sim.state.target_m[:2], 0.5, (64, 64))
+        with Landing(server, scene=sc) as run:
+            run.reset(5)
+            fsw = run.fsw
+            fsw.hda.scans.clear()
+            fsw.hda.scan(fsw.nav.estimate(), fsw.state.target_m)
+            cloud = fsw.hda.scans[-1]
+            grid = hda.GridSpec.centred(fsw.state.target_m[:2], 0.5, (64, 64))
             elev, count = hda.grid_points(cloud, grid)
             filled[k_max] = (int(np.sum(count > 0)), elev)
-        finally:
-            link.close()
     n1, e1 = filled[1]
     n3, e3 = filled[3]
     assert n3 >= 5 * max(n1, 1), (n1, n3)
@@ -158,12 +183,9 @@ def test_hda_mosaic_fills_the_footprint_cells_a_single_scan_misses(server):
         assert np.median(np.abs(e1[both] - e3[both])) < 0.3
 
 
-def _attitude_error_rad(sim) -> float:
-    from gnc_client.navigation.geometry import quat_to_matrix, so3_log
-
-    est = sim.nav.estimate()
-    return float(np.linalg.norm(so3_log(quat_to_matrix(sim.state.truth.attitude_wxyz)
-                                        @ quat_to_matrix(est.attitude_wxyz).T)))
+def _attitude_error_rad(run) -> float:
+    r = run.recorder.rows[-1]
+    return float(np.linalg.norm([r["att_err_x_rad"], r["att_err_y_rad"], r["att_err_z_rad"]]))
 
 
 def test_star_tracker_feeds_the_filter_and_its_failure_is_logged_once(server):
@@ -174,20 +196,16 @@ def test_star_tracker_feeds_the_filter_and_its_failure_is_logged_once(server):
     for name, tracker in (("off", dataclasses.replace(base.sensors.star_tracker, enabled=False)),
                           ("on", dataclasses.replace(base.sensors.star_tracker, enabled=True, fail_after_s=3.0))):
         scene = dataclasses.replace(base, sensors=dataclasses.replace(base.sensors, star_tracker=tracker))
-        link = SensorLink(server)
-        try:
-            sim = LandingSimulation(scene, link, seed=21)
+        with Landing(server, scene=scene) as run:
             events = []
-            sim.recorder.event = events.append
-            sim.reset()
+            run.recorder.event = events.append
+            run.reset(21)
             err_at_fail = None
             for _ in range(TICKS):
-                sim.step()
-                if err_at_fail is None and sim.state.t_s >= 3.0:
-                    err_at_fail = _attitude_error_rad(sim)
-            results[name] = (err_at_fail, sim.nav.update_counts(), events)
-        finally:
-            link.close()
+                run.step()
+                if err_at_fail is None and run.t_s >= 3.0:
+                    err_at_fail = _attitude_error_rad(run)
+            results[name] = (err_at_fail, run.fsw.nav.update_counts(), events)
     arcsec = np.pi / 180 / 3600
     err_on, counts_on, events_on = results["on"]
     err_off, counts_off, _ = results["off"]
@@ -202,21 +220,20 @@ def test_hda_images_look_at_the_target_and_the_camera_keeps_to_sunlit_ground(ser
     map; where the orbital DEM puts the map in a wall's shadow the camera
     looks for no cast-shadow block (test_small's canyon wall stands 16-17 deg high towards the sun)."""
     results = {}
+    def lower_sun(elevation_deg):
+        def change(model):     # the flight software's view of the sun only: the renderer keeps 20 deg
+            sun = np.asarray(model["sun_direction_scene"], float)
+            az, e = np.arctan2(sun[1], sun[0]), np.radians(elevation_deg)
+            return {**model, "sun_direction_scene": [np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)]}
+        return change
+
     for name, elevation_deg in (("sun_20", None), ("sun_10", 10.0)):
-        link = SensorLink(server)
-        try:
-            sim = LandingSimulation(load_scene(SCENE), link, seed=5)
-            if elevation_deg is not None:   # the client's view of the sun only: the renderer keeps 20 deg
-                az = np.arctan2(sim.sun_dir_scene[1], sim.sun_dir_scene[0])
-                e = np.radians(elevation_deg)
-                sim.sun_dir_scene = np.array([np.cos(e) * np.cos(az), np.cos(e) * np.sin(az), np.sin(e)])
+        with Landing(server, vehicle_model=None if elevation_deg is None else lower_sun(elevation_deg)) as run:
             events = []
-            sim.recorder.event = events.append
-            sim.reset()
-            results[name] = (sim._last_maps, [e for e in events if e["kind"] == "hda_illumination"], sim)
-        finally:
-            link.close()
-    lit_maps, lit_events, sim = results["sun_20"]
+            run.recorder.event = events.append
+            run.reset(5)
+            results[name] = (run.fsw.hda.last_maps, [e for e in events if e["kind"] == "hda_illumination"], run)
+    lit_maps, lit_events, _ = results["sun_20"]
     dark_maps, dark_events, _ = results["sun_10"]
     assert len(lit_events) == 1 and lit_events[0]["sunlit_fraction"] > 0.5, lit_events
     assert len(dark_events) == 1 and dark_events[0]["sunlit_fraction"] == 0.0, dark_events

@@ -1,0 +1,85 @@
+"""The plant's truth rows as the run's records read them, tick by tick.
+
+:class:`MemoryTruthFeed` reads a :class:`gnc_client.truth.truth_log.TruthLog` of a plant in this
+process; :class:`FileTruthFeed` the file a plant in another process writes (``--truth-log``),
+which holds a tick's row before the plant answers the step. Both give the same float64 rows.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..truth.truth_log import TRUTH_COLUMNS
+
+_WIDTH = len(TRUTH_COLUMNS)
+_ROW_BYTES = 8 * _WIDTH
+
+
+class TruthFeed:
+    """``new_rows()``: the rows logged since the last call; ``all_rows()``: every row of the run."""
+
+    def __init__(self):
+        self._rows: list[np.ndarray] = []
+        self._given = 0
+
+    def reset(self) -> None:
+        self._rows = []
+        self._given = 0
+
+    def _pull(self) -> None:
+        raise NotImplementedError
+
+    def new_rows(self) -> np.ndarray:
+        self._pull()
+        out = self._rows[self._given:]
+        self._given = len(self._rows)
+        return np.array(out, dtype="<f8").reshape(-1, _WIDTH)
+
+    def all_rows(self) -> np.ndarray:
+        self._pull()
+        return np.array(self._rows, dtype="<f8").reshape(-1, _WIDTH)
+
+    def close(self) -> None:
+        pass
+
+
+class MemoryTruthFeed(TruthFeed):
+    def __init__(self, log):
+        super().__init__()
+        self.log = log
+
+    def _pull(self) -> None:
+        rows = self.log.rows_list()
+        self._rows.extend(rows[len(self._rows):])
+
+
+class FileTruthFeed(TruthFeed):
+    """Reads whole rows as they are appended (the plant truncates the file at each reset)."""
+
+    def __init__(self, path: str | Path):
+        super().__init__()
+        self.path = Path(path)
+        self._file = None
+        self._partial = b""
+
+    def reset(self) -> None:
+        super().reset()
+        self.close()
+        self._file = open(self.path, "rb")
+        self._partial = b""
+
+    def _pull(self) -> None:
+        if self._file is None:
+            return
+        data = self._partial + self._file.read()
+        n = len(data) // _ROW_BYTES
+        if n:
+            block = np.frombuffer(data[: n * _ROW_BYTES], dtype="<f8").reshape(n, _WIDTH)
+            self._rows.extend(block.copy())
+        self._partial = data[n * _ROW_BYTES:]
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None

@@ -23,6 +23,8 @@ SUBCOMMANDS: dict[str, tuple[str, str, str]] = {
     "campaign": ("gnc_client.campaign", "main_campaign", "run a Monte-Carlo campaign of landings on Dask"),
     "plant": ("gnc_client.truth.plant_server", "main_plant",
               "serve the vehicle socket: the truth side of a landing, for any flight software"),
+    "replay": ("gnc_client.report.replay", "main_replay",
+               "serve a finished run's run.mcap over Foxglove WebSocket on 127.0.0.1, paced by simulation time"),
 }
 
 

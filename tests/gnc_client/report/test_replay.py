@@ -205,3 +205,30 @@ def test_replay_rejects_a_run_dir_without_run_mcap(tmp_path, capsys):
     (tmp_path / "run.mcap").write_bytes(b"not an mcap file")
     assert main(["replay", str(tmp_path)]) == 2
     assert "not a readable MCAP file" in capsys.readouterr().err
+
+
+def test_the_apps_playback_controls_pause_seek_and_change_speed(run_dir):
+    from types import SimpleNamespace
+
+    from foxglove.websocket import PlaybackCommand, PlaybackStatus
+
+    from gnc_client.report.replay import Replay
+
+    replay = Replay(run_dir / "run.mcap", port=0, speed=1.0, wait_s=1.0)
+    try:
+        end_ns = replay.info.end_ns
+        state = replay._control(SimpleNamespace(playback_command=PlaybackCommand.Pause, playback_speed=2.5,
+                                                seek_time=end_ns + 10**9, request_id="r1"))
+        assert state.status == PlaybackStatus.Paused and state.playback_speed == 2.5 and state.did_seek
+        assert state.request_id == "r1" and replay._seek_ns == end_ns         # a seek is clamped to the file
+        state = replay._control(SimpleNamespace(playback_command=PlaybackCommand.Play, playback_speed=float("nan"),
+                                                seek_time=None, request_id="r2"))
+        assert state.status == PlaybackStatus.Playing and state.playback_speed == 2.5 and not state.did_seek
+        # with the seek pending, a pass starts at the end of the file: only the last tick's messages go out
+        seek = replay._play_from(replay.info.start_ns)
+        assert seek == end_ns and replay.sent == 0
+        assert replay._play_from(seek) is None
+        _, messages = read_file(run_dir / "run.mcap")
+        assert replay.sent == sum(1 for m in messages if m[0] == end_ns) > 0
+    finally:
+        replay.close()

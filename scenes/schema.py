@@ -237,6 +237,51 @@ class Mount:
     roll_deg: float = spec(0.0, lo=-360.0, hi=360.0, doc="about the boresight")
 
 
+# Fault injection, per sensor ([sensors.<name>.fault]). A fault acts on the truth side, in the
+# plant, between the sensor and the flight software, over scene time [start_s, end_s).
+FAULT_NEVER_S = 1e9
+
+
+@dataclass(frozen=True)
+class ImagerFault:
+    """A camera or thermal-camera fault: fail (no frames), dropout (frames lost at random), stuck
+    (the last good frame repeated) or blind (a saturated or a black frame)."""
+
+    mode: str = spec("none", choices=("none", "fail", "dropout", "stuck", "blind"),
+                     doc="none | fail | dropout | stuck | blind")
+    start_s: float = spec(0.0, lo=-1e9, hi=1e9, doc="scene time the fault begins")
+    end_s: float = spec(FAULT_NEVER_S, lo=-1e9, hi=1e9, doc="scene time the fault ends (default 1e9: never)")
+    dropout_probability: float = spec(0.0, lo=0.0, hi=1.0, doc="mode dropout: the chance that each frame is lost")
+    blind_level: str = spec("saturated", choices=("saturated", "black"),
+                            doc="mode blind: saturated (into the sun) or black (a shadow the camera sees nothing in)")
+
+
+@dataclass(frozen=True)
+class LidarFault:
+    """A Lidar fault: fail (no frames: a rangefinder that never came on), dropout, stuck, or bias
+    (every range off by bias_m, not announced)."""
+
+    mode: str = spec("none", choices=("none", "fail", "dropout", "stuck", "bias"),
+                     doc="none | fail | dropout | stuck | bias")
+    start_s: float = spec(0.0, lo=-1e9, hi=1e9, doc="scene time the fault begins")
+    end_s: float = spec(FAULT_NEVER_S, lo=-1e9, hi=1e9, doc="scene time the fault ends (default 1e9: never)")
+    dropout_probability: float = spec(0.0, lo=0.0, hi=1.0, doc="mode dropout: the chance that each frame is lost")
+    bias_m: float = spec(0.0, lo=-1000.0, hi=1000.0, doc="mode bias: added to every range along its beam")
+
+
+@dataclass(frozen=True)
+class StarTrackerFault:
+    """A star-tracker fault: fail (no answers), dropout, stuck (the last good attitude repeated) or
+    bias (a fixed rotation about the tracker's x axis, across the boresight, not announced)."""
+
+    mode: str = spec("none", choices=("none", "fail", "dropout", "stuck", "bias"),
+                     doc="none | fail | dropout | stuck | bias")
+    start_s: float = spec(0.0, lo=-1e9, hi=1e9, doc="scene time the fault begins")
+    end_s: float = spec(FAULT_NEVER_S, lo=-1e9, hi=1e9, doc="scene time the fault ends (default 1e9: never)")
+    dropout_probability: float = spec(0.0, lo=0.0, hi=1.0, doc="mode dropout: the chance that each answer is lost")
+    bias_arcsec: float = spec(0.0, lo=-36000.0, hi=36000.0, doc="mode bias: attitude error across the boresight")
+
+
 @dataclass(frozen=True)
 class Camera:
     enabled: bool = spec(True)
@@ -259,6 +304,7 @@ class Camera:
     illuminator_W: float = spec(0.0, lo=0.0, hi=1e5, doc="lander-mounted lamp power (0: off)")
     illuminator_beam_deg: float = spec(60.0, lo=1.0, hi=180.0)
     mount: Mount = spec(Mount())
+    fault: ImagerFault = spec(ImagerFault(), doc="fault injection ([sensors.camera.fault])")
 
 
 @dataclass(frozen=True)
@@ -274,6 +320,7 @@ class Thermal:
     netd_K: float = spec(0.05, lo=0.0, hi=100.0, doc="NETD at netd_reference_K")
     netd_reference_K: float = spec(300.0, lo=10.0, hi=1000.0)
     mount: Mount = spec(Mount())
+    fault: ImagerFault = spec(ImagerFault(), doc="fault injection ([sensors.thermal.fault])")
 
 
 @dataclass(frozen=True)
@@ -293,6 +340,7 @@ class Lidar:
     return_mode: str = spec("nearest", choices=("nearest", "mean"))
     dropout_probability: float = spec(0.01, lo=0.0, hi=1.0)
     mount: Mount = spec(Mount())
+    fault: LidarFault = spec(LidarFault(), doc="fault injection ([sensors.lidar.fault])")
 
 
 @dataclass(frozen=True)
@@ -323,6 +371,7 @@ class StarTracker:
                                     doc="no solution while the sun is this close to the boresight")
     dropout_probability: float = spec(0.0, lo=0.0, hi=1.0)
     fail_after_s: float = spec(1e9, lo=0.0, hi=1e9, doc="the tracker stops answering from this time (fault injection)")
+    fault: StarTrackerFault = spec(StarTrackerFault(), doc="fault injection ([sensors.star_tracker.fault])")
 
 
 @dataclass(frozen=True)
@@ -655,11 +704,40 @@ def _cross_check(ctx: _Ctx, s: Scene) -> None:
     li = s.sensors.lidar
     if li.range_min_m >= li.range_max_m:
         ctx.fail("sensors.lidar.range_min_m", f"must be below range_max_m ({li.range_max_m})", li.range_min_m)
+    for name in FAULT_SENSORS:
+        _check_fault(ctx, f"sensors.{name}", getattr(s.sensors, name))
     names = [p.name for p in s.plumes]
     if len(set(names)) != len(names):
         ctx.fail("plumes", "plume names must be unique", names)
     if s.hda.stop_altitude_m >= s.hda.start_altitude_m:
         ctx.fail("hda.stop_altitude_m", f"must be below hda.start_altitude_m ({s.hda.start_altitude_m})", s.hda.stop_altitude_m)
+
+
+#: The sensors with a [sensors.<name>.fault] table.
+FAULT_SENSORS = ("camera", "thermal", "lidar", "star_tracker")
+
+
+def _check_fault(ctx: _Ctx, key: str, sensor: Any) -> None:
+    """A fault's keys must fit its mode: a window that ends after it begins, and each mode's
+    parameter set only for that mode (a parameter the mode ignores is a mistake, not a no-op)."""
+    f = sensor.fault
+    k = f"{key}.fault"
+    if f.end_s <= f.start_s:
+        ctx.fail(f"{k}.end_s", f"must be after {k}.start_s ({f.start_s})", f.end_s)
+    if f.mode == "dropout" and f.dropout_probability <= 0.0:
+        ctx.fail(f"{k}.dropout_probability", "must be > 0 when mode = 'dropout'", f.dropout_probability)
+    if f.mode != "dropout" and f.dropout_probability != 0.0:
+        ctx.fail(f"{k}.dropout_probability", f"applies only to mode 'dropout' (mode is {f.mode!r})",
+                 f.dropout_probability)
+    bias_key = next((n for n in ("bias_m", "bias_arcsec") if hasattr(f, n)), None)
+    if bias_key is not None:
+        b = getattr(f, bias_key)
+        if f.mode == "bias" and b == 0.0:
+            ctx.fail(f"{k}.{bias_key}", "must be nonzero when mode = 'bias'", b)
+        if f.mode != "bias" and b != 0.0:
+            ctx.fail(f"{k}.{bias_key}", f"applies only to mode 'bias' (mode is {f.mode!r})", b)
+    if f.mode != "none" and not sensor.enabled:
+        ctx.warn(f"{k}.mode", f"has no effect: {key} is disabled", f.mode)
 
 
 def parse_scene(text: str, source: str = "<string>") -> Scene:

@@ -13,6 +13,10 @@ samples of the tick (each the mean over its own period), the star tracker when d
 frames that fall due at the tick's end. The touchdown (true height above the ground <= 0) ends the
 step early and the run.
 
+Sensor faults (the scene's ``[sensors.<name>.fault]``, :mod:`.faults`) act between the sensors
+and the flight software: a frame lost, repeated, biased or blinded. Their onsets are plant events
+(kind "fault") for the run's records.
+
 The attitude control system is the plant's: the command gives a target attitude (or a body
 rate), and the ACS slews the true attitude to it within the vehicle's rate and acceleration
 limits, as the in-process loop's ACS does for a thrust direction.
@@ -26,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from scenes.schema import Scene
+from scenes.schema import FAULT_SENSORS, Scene
 from scenes.seeding import subsystem_rng
 
 from ..client import RemoteError
@@ -36,6 +40,7 @@ from ..dynamics import (DynamicsParams, GravityModel, TruthState, attitude_rate_
 from ..dynamics import T_scene_sensor as truth_T_scene_sensor
 from ..imu import Imu, ImuParams
 from ..star_tracker import StarTracker, StarTrackerParams
+from .faults import SensorFaults, fault_rngs
 from .score import touchdown_truth, verdict
 from .sensor_link import CAPTURE_SENSORS
 from .vehicle import draw_vehicle, nominal_vehicle
@@ -187,6 +192,7 @@ class Plant:
         self.star_tracker = (StarTracker(StarTrackerParams.from_scene(s.sensors.star_tracker),
                                          subsystem_rng(self.seed, "star_tracker"))
                              if s.sensors.star_tracker.enabled else None)
+        self.faults = SensorFaults(s.sensors, fault_rngs(s.sensors, self.seed, FAULT_SENSORS, subsystem_rng))
         self.request_id = 0
         self.next_capture_t_s = {n: (ini.t_s if getattr(s.sensors, n).enabled else math.inf) for n in CAPTURE_SENSORS}
         self.done = False
@@ -251,8 +257,9 @@ class Plant:
             t = self._truth.t_s
             if self.star_tracker is not None and self.star_tracker.due(t):
                 st = self.star_tracker.sample(t, self._truth.attitude_wxyz, self.sun_direction_scene)
-                stars.append((st.t_s, st.attitude_wxyz, st.reason))
+                stars.append(self.faults.star_sample(st.t_s, st.attitude_wxyz, st.reason))
             frames += self._frames_due()
+            events += self.faults.take_events()     # fault onsets and ends (a reset's come with the first step)
             if self._contact_or_end():
                 break
         return StepResult(t_s=self._truth.t_s, imu_t_s=np.asarray(t_imu, dtype=float),
@@ -329,8 +336,14 @@ class Plant:
                 continue
             self.next_capture_t_s[name] = t + 1.0 / sensor.rate_hz
             scanning = name == "lidar" and sensor.mode == "scan"
+            lost = self.faults.drop(name, t)
+            if lost is not None:
+                self.request_id += 1        # counted, so that no other sensor's noise moves
+                out.append((name, None, lost, t))
+                continue
             try:
-                out.append((name, self._take(name, self.T_body_sensor[name], scanning), None, t))
+                out.append((name, self.faults.frame(name, self._take(name, self.T_body_sensor[name], scanning), t),
+                            None, t))
             except RemoteError as exc:
                 out.append((name, None, f"server error {exc.code}: {exc.message}", t))
         return out
@@ -351,8 +364,12 @@ class Plant:
             if abs(float(np.linalg.norm(q)) - 1.0) > 1e-6:
                 raise PlantError("bad_field", f"capture.gimbal_wxyz: must be a unit quaternion, got {gimbal_wxyz!r}")
             T[:3, :3] = quat_to_matrix(q)
+        lost = self.faults.drop(sensor, self._truth.t_s)
+        if lost is not None:
+            self.request_id += 1
+            raise PlantError("internal", f"capture: no {sensor} frame: {lost}")
         try:
-            return self._take(sensor, T, False)
+            return self.faults.frame(sensor, self._take(sensor, T, False), self._truth.t_s)
         except RemoteError as exc:
             raise PlantError("internal", f"the sensor server refused the {sensor} capture: {exc.code}: {exc.message}")
 

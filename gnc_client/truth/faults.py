@@ -36,11 +36,14 @@ from ..star_tracker import ARCSEC_RAD, R_body_tracker
 
 FAILED_REASON = "sensor failed: no output"
 DROPOUT_REASON = "dropout: frame lost"
+#: Times are sums of ticks: 1.0 s may be 0.9999999999999999 s (the plant's due test uses the same).
+TIME_TOLERANCE_S = 1e-9
 
 
 def is_active(fault: Any, t_s: float) -> bool:
-    """Whether ``fault`` (a scene fault table) acts at scene time ``t_s``."""
-    return fault.mode != "none" and fault.start_s <= t_s < fault.end_s
+    """Whether ``fault`` (a scene fault table) acts at scene time ``t_s``: in ``[start_s, end_s)``,
+    with the plant's 1 ns tolerance on times summed tick by tick."""
+    return fault.mode != "none" and fault.start_s <= t_s + TIME_TOLERANCE_S and t_s + TIME_TOLERANCE_S < fault.end_s
 
 
 def dropout_reason(fault: Any, rng: np.random.Generator) -> str | None:
@@ -153,7 +156,7 @@ class SensorFaults:
             self._phase[sensor] = "on"
             self._events.append({"t_s": float(t_s), "kind": "fault", "sensor": sensor, "mode": fault.mode,
                                  "start_s": fault.start_s, "end_s": fault.end_s})
-        elif not on and phase == "on" and t_s >= fault.end_s:
+        elif not on and phase == "on" and t_s + TIME_TOLERANCE_S >= fault.end_s:
             self._phase[sensor] = "over"
             self._events.append({"t_s": float(t_s), "kind": "fault_end", "sensor": sensor, "mode": fault.mode})
         return fault if on else None

@@ -1,0 +1,193 @@
+"""Sensor faults in the plant, against a real sensor server on loopback: a failed Lidar gives
+dropouts only, a blinded camera gives saturated or black frames, a stuck sensor repeats its last
+good output, a Lidar bias moves every range by the bias, each onset is one plant event, and a run
+with faults is as deterministic as one without."""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import warnings
+
+import numpy as np
+import pytest
+
+from gnc_client.embedded_server import ServerAddress, free_port_block
+from gnc_client.truth.faults import DROPOUT_REASON, FAILED_REASON
+from gnc_client.truth.plant import ActuatorCommand, Plant, PlantError
+from gnc_client.truth.sensor_link import SensorLink
+from scenes.schema import SCENES_DIR, ImagerFault, LidarFault, StarTrackerFault, load_scene
+from sensor_server.app import build_backends
+from sensor_server.daemon import start_in_thread
+
+SCENE = SCENES_DIR / "test_small.toml"
+FAULT_TYPES = {"camera": ImagerFault, "thermal": ImagerFault, "lidar": LidarFault, "star_tracker": StarTrackerFault}
+
+
+def small():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return load_scene(SCENE)
+
+
+@pytest.fixture(scope="module")
+def sensor_server():
+    base = free_port_block()
+    daemon = start_in_thread(build_backends(small()), base_port=base)
+    try:
+        yield ServerAddress.from_base(f"127.0.0.1:{base}")
+    finally:
+        daemon.stop()
+
+
+def faulted(scene=None, star_tracker_on=False, **faults):
+    """``scene`` with ``faults`` ({sensor: {key: value}}) set as its sensors' fault tables."""
+    s = scene or small()
+    sensors = s.sensors
+    if star_tracker_on:
+        sensors = dataclasses.replace(sensors, star_tracker=dataclasses.replace(sensors.star_tracker, enabled=True))
+    for name, keys in faults.items():
+        section = getattr(sensors, name)
+        sensors = dataclasses.replace(sensors, **{name: dataclasses.replace(section, fault=FAULT_TYPES[name](**keys))})
+    return dataclasses.replace(s, sensors=sensors)
+
+
+def fly(address, scene, seed=5, seconds=4):
+    """A reset and ``seconds`` one-second hover steps; (all frame entries, star answers, events)."""
+    link = SensorLink(address, run_seed=seed)
+    try:
+        plant = Plant(scene, link)
+        r = plant.reset(seed)
+        q = tuple(r["handover"]["attitude_wxyz"])
+        frames, stars, events = list(r["frames"]), [], []
+        for _ in range(seconds):
+            m = plant.step(ActuatorCommand(150.0, q), 1.0)
+            frames += m.frames
+            stars += m.star_tracker
+            events += m.events
+        return frames, stars, events
+    finally:
+        link.close()
+
+
+def of(frames, sensor):
+    return [(f, why, t) for name, f, why, t in frames if name == sensor]
+
+
+def payload(frame) -> bytes:
+    return b"".join(v for k, v in sorted(frame.fields.items()) if isinstance(v, bytes))
+
+
+def digest(run) -> str:
+    frames, stars, events = run
+    h = hashlib.sha256()
+    for name, f, why, t in frames:
+        h.update(repr((name, why, t)).encode())
+        if f is not None:
+            # (frame_index is the server's own count of the frames it has served, across runs)
+            h.update(repr((f.id, f.t_s)).encode() + payload(f))
+    for t, q, why in stars:
+        h.update(repr((t, why)).encode() + (b"" if q is None else np.asarray(q, "<f8").tobytes()))
+    h.update(repr(events).encode())
+    return h.hexdigest()
+
+
+def fault_events(events):
+    return [e for e in events if e["kind"] in ("fault", "fault_end")]
+
+
+def test_a_lidar_that_never_came_on_gives_dropouts_only_and_moves_no_other_sensor(sensor_server):
+    clean = fly(sensor_server, small())
+    frames, _, events = fly(sensor_server, faulted(lidar={"mode": "fail"}))
+    lidar = of(frames, "lidar")
+    assert len(lidar) == 5 and all(f is None and why == FAILED_REASON for f, why, _ in lidar)
+    # the other sensors' frames are those of the run without the fault, byte for byte
+    for sensor in ("camera", "thermal"):
+        a, b = of(clean[0], sensor), of(frames, sensor)
+        assert [payload(f) for f, _, _ in a] == [payload(f) for f, _, _ in b] and len(a) >= 5
+    assert fault_events(events) == [{"t_s": 0.0, "kind": "fault", "sensor": "lidar", "mode": "fail", "start_s": 0.0,
+                                     "end_s": 1e9}]
+    assert not fault_events(clean[2])
+
+
+def test_a_camera_blinded_at_a_time_sees_full_scale_or_black(sensor_server):
+    saturated, _, events = fly(sensor_server, faulted(camera={"mode": "blind", "start_s": 1.5,
+                                                              "blind_level": "saturated"}))
+    before = [f.image for f, _, t in of(saturated, "camera") if t < 1.5 - 1e-9]
+    after = [f.image for f, _, t in of(saturated, "camera") if t >= 1.5 - 1e-9]
+    assert len(before) == 3 and len(after) == 6
+    assert all(img.mean() < 200 and img.std() > 5 for img in before)       # a lit, textured scene
+    assert all(np.all(img == 255) for img in after)                         # 8-bit full scale
+    onsets = [e for e in events if e["kind"] == "fault"]
+    assert len(onsets) == 1 and onsets[0]["t_s"] == pytest.approx(1.5) and onsets[0]["mode"] == "blind"
+    black, _, _ = fly(sensor_server, faulted(camera={"mode": "blind", "start_s": 1.5, "blind_level": "black"},
+                                             thermal={"mode": "blind", "blind_level": "saturated"}))
+    after = [f.image for f, _, t in of(black, "camera") if t >= 1.5 - 1e-9]
+    # read noise only: 10 e- at the frame's gain (~78 e-/DN) rounds to zero almost everywhere
+    assert all(img.mean() < 1.0 and img.max() <= 2 for img in after)
+    thermal = [f.image for f, _, _ in of(black, "thermal")]
+    assert all(np.all(img == img.max()) and img.max() > 0 for img in thermal)    # flat: no contrast left
+
+
+def test_a_star_tracker_that_fails_answers_no_more(sensor_server):
+    _, stars, events = fly(sensor_server, faulted(star_tracker_on=True, star_tracker={"mode": "fail", "start_s": 2.0}))
+    good = [(t, q) for t, q, _ in stars if t < 2.0 - 1e-9]
+    bad = [(t, q, why) for t, q, why in stars if t >= 2.0 - 1e-9]
+    assert len(good) >= 3 and all(q is not None for _, q in good)
+    assert len(bad) >= 4 and all(q is None and why == FAILED_REASON for _, q, why in bad)
+    assert [e["sensor"] for e in fault_events(events)] == ["star_tracker"]
+
+
+def test_a_stuck_lidar_repeats_its_last_good_frame_silently(sensor_server):
+    frames, _, events = fly(sensor_server, faulted(lidar={"mode": "stuck", "start_s": 0.5, "end_s": 2.5}))
+    lidar = of(frames, "lidar")                                  # at 0, 1, 2, 3, 4 s
+    assert all(f is not None for f, _, _ in lidar)
+    held = payload(lidar[0][0])
+    assert payload(lidar[1][0]) == held and payload(lidar[2][0]) == held
+    assert payload(lidar[3][0]) != held and payload(lidar[4][0]) != held     # the window ended at 2.5 s
+    assert [f.t_s for f, _, _ in lidar] == pytest.approx([0.0, 1.0, 2.0, 3.0, 4.0])   # new time tags
+    assert [(e["kind"], round(e["t_s"], 6)) for e in fault_events(events)] == [("fault", 1.0), ("fault_end", 3.0)]
+
+
+def test_a_lidar_bias_moves_every_range_along_its_beam(sensor_server):
+    clean = of(fly(sensor_server, small())[0], "lidar")
+    biased = of(fly(sensor_server, faulted(lidar={"mode": "bias", "bias_m": 5.0, "start_s": 1.0}))[0], "lidar")
+    assert payload(clean[0][0]) == payload(biased[0][0])                    # before the onset
+    for (a, _, _), (b, _, _) in zip(clean[1:], biased[1:]):
+        valid = np.isfinite(a.ranges_m)
+        assert np.array_equal(valid, np.isfinite(b.ranges_m)) and valid.sum() > 900
+        np.testing.assert_allclose(b.ranges_m[valid] - a.ranges_m[valid], 5.0, atol=1e-3)
+        np.testing.assert_allclose(np.linalg.norm(b.points_m, axis=1) - np.linalg.norm(a.points_m, axis=1), 5.0,
+                                   atol=1e-3)
+        unit_a = a.points_m / np.linalg.norm(a.points_m, axis=1)[:, None]
+        unit_b = b.points_m / np.linalg.norm(b.points_m, axis=1)[:, None]
+        np.testing.assert_allclose(unit_a, unit_b, atol=1e-5)                # along the same beams
+        assert b.fields["count"] == a.fields["count"]
+
+
+def test_dropouts_are_drawn_from_the_run_seed_and_repeat_bit_for_bit(sensor_server):
+    scene = faulted(star_tracker_on=True, lidar={"mode": "dropout", "dropout_probability": 0.5},
+                    camera={"mode": "blind", "blind_level": "black", "start_s": 2.0},
+                    star_tracker={"mode": "bias", "bias_arcsec": 600.0})
+    a, b = fly(sensor_server, scene, seed=11), fly(sensor_server, scene, seed=11)
+    assert digest(a) == digest(b)
+    lost = [why for f, why, _ in of(a[0], "lidar") if f is None]
+    assert lost and all(why == DROPOUT_REASON for why in lost)
+    c = fly(sensor_server, scene, seed=12, seconds=8)
+    assert digest(c) != digest(a)
+
+
+def test_a_scene_file_with_a_fault_table_flies_it_and_a_capture_of_a_failed_sensor_is_refused(sensor_server, tmp_path):
+    path = tmp_path / "lidar_off.toml"
+    path.write_text(SCENE.read_text().replace("[sensors.lidar]\n", "[sensors.lidar.fault]\nmode = \"fail\"\n\n"
+                                                                  "[sensors.lidar]\n", 1))
+    scene = load_scene(path)
+    assert scene.sensors.lidar.fault.mode == "fail" and scene.sensors.camera.fault.mode == "none"
+    link = SensorLink(sensor_server, run_seed=3)
+    try:
+        plant = Plant(scene, link)
+        plant.reset(3)
+        with pytest.raises(PlantError, match="no lidar frame: sensor failed"):
+            plant.capture("lidar")
+        assert plant.capture("camera").image.shape == (128, 128)
+    finally:
+        link.close()

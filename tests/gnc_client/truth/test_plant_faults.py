@@ -191,3 +191,38 @@ def test_a_scene_file_with_a_fault_table_flies_it_and_a_capture_of_a_failed_sens
         assert plant.capture("camera").image.shape == (128, 128)
     finally:
         link.close()
+
+
+def test_the_health_monitor_finds_each_plant_fault_in_what_the_plant_delivers(sensor_server):
+    """The truth side's faults, seen only through the measurements: the flight software's monitor
+    names each one, and nothing on the healthy sensors."""
+    from gnc_client.navigation.sensor_health import SensorExpectation, SensorHealthMonitor
+
+    s = small()
+    scene = faulted(star_tracker_on=True, lidar={"mode": "fail"},
+                    camera={"mode": "blind", "start_s": 1.5, "blind_level": "black"},
+                    star_tracker={"mode": "stuck", "start_s": 2.0})
+    frames, stars, plant_events = fly(sensor_server, scene, seconds=6)
+    mon = SensorHealthMonitor({
+        "camera": SensorExpectation(1.0 / s.sensors.camera.rate_hz, "imager", full_scale=2 ** s.sensors.camera.bits - 1),
+        "thermal": SensorExpectation(1.0 / s.sensors.thermal.rate_hz, "imager"),
+        "lidar": SensorExpectation(1.0 / s.sensors.lidar.rate_hz, "lidar", range_max_m=s.sensors.lidar.range_max_m),
+        "star_tracker": SensorExpectation(1.0 / s.sensors.star_tracker.rate_hz, "attitude"),
+    }, start_t_s=0.0)
+    arrivals = sorted([(t, 0, name, f, why) for name, f, why, t in frames] + [(t, 1, "star_tracker", q, why)
+                                                                              for t, q, why in stars],
+                      key=lambda a: (a[0], a[1]))
+    events = []
+    for t, _, name, data, why in arrivals:
+        if name == "star_tracker":
+            events += mon.attitude(t, data, why)
+        elif data is None:
+            events += mon.dropout(name, t, why)
+        elif name == "lidar":
+            events += mon.lidar(t, data.ranges_m)
+        else:
+            events += mon.image(name, t, data.image)
+    found = {(e["sensor"], e["mode"]) for e in events if e["kind"] == "sensor_fault"}
+    assert found == {("lidar", "failed"), ("camera", "blind"), ("star_tracker", "stuck")}, events
+    assert len([e for e in events if e["kind"] == "sensor_fault"]) == 3
+    assert {e["sensor"] for e in plant_events if e["kind"] == "fault"} == {"lidar", "camera", "star_tracker"}

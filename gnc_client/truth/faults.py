@@ -36,6 +36,8 @@ from ..star_tracker import ARCSEC_RAD, R_body_tracker
 
 FAILED_REASON = "sensor failed: no output"
 DROPOUT_REASON = "dropout: frame lost"
+#: Plant event kinds that are the run's truth record only: the vehicle socket does not send them.
+TRUTH_EVENT_KINDS = ("fault", "fault_end")
 #: Times are sums of ticks: 1.0 s may be 0.9999999999999999 s (the plant's due test uses the same).
 TIME_TOLERANCE_S = 1e-9
 

@@ -32,6 +32,7 @@ from protocol.vehicle import (VEHICLE_SOCKET, CommandReply, CommandRequest, Meas
                               ScoreReply, ScoreRequest, StepReply, StepRequest, VehicleCaptureRequest, frame_entry)
 from scenes.schema import Scene
 
+from .faults import TRUTH_EVENT_KINDS
 from .plant import CAPTURE_SENSORS, MAX_STEP_S, ActuatorCommand, Plant, PlantError
 
 #: Largest request frame the vehicle socket reads (its requests are a few hundred bytes).
@@ -75,6 +76,7 @@ class PlantSession:
         self._link = link_factory(None)
         self._target_xy_m = target_xy_m
         self.plant = Plant(scene, self._link, target_xy_m=target_xy_m)
+        self.truth_events: list = []
         self._model = self._static_model()
         # Real time (SPEC.md 11.8): the socket adapter sets ``push`` to send unasked messages;
         # the ticker thread steps the plant on the wall clock with the latest command.
@@ -179,6 +181,7 @@ class PlantSession:
         self._link.close()
         self._link = self._link_factory(seed)
         self.plant = Plant(self.scene, self._link, target_xy_m=self._target_xy_m)
+        self.truth_events = []      # this run's fault onsets and ends (two per sensor at most)
         out = self.plant.reset(seed)
         h = out["handover"]
         handover = {"position_m": [float(x) for x in h["position_m"]],
@@ -263,7 +266,10 @@ class PlantSession:
         r = self.plant.step(ActuatorCommand(msg.thrust_N, msg.attitude_wxyz, msg.body_rate_rad_per_s), msg.duration_s)
         stars = [{"t_s": float(t), "attitude_wxyz": None if q is None else [float(x) for x in q], "reason": reason}
                  for t, q, reason in r.star_tracker]
-        fields: dict[str, Any] = {"landed": bool(r.landed), "events": r.events}
+        # fault onsets are the run's record, not news for the flight software: kept here, not sent
+        self.truth_events += [e for e in r.events if e["kind"] in TRUTH_EVENT_KINDS]
+        fields: dict[str, Any] = {"landed": bool(r.landed),
+                                  "events": [e for e in r.events if e["kind"] not in TRUTH_EVENT_KINDS]}
         if self.plant.failure_reason:
             fields["failure_reason"] = self.plant.failure_reason
         return StepReply(id=msg.id, t_s=r.t_s, imu_count=int(len(r.imu_t_s)),

@@ -226,3 +226,21 @@ def test_the_health_monitor_finds_each_plant_fault_in_what_the_plant_delivers(se
     assert found == {("lidar", "failed"), ("camera", "blind"), ("star_tracker", "stuck")}, events
     assert len([e for e in events if e["kind"] == "sensor_fault"]) == 3
     assert {e["sensor"] for e in plant_events if e["kind"] == "fault"} == {"lidar", "camera", "star_tracker"}
+
+
+def test_the_vehicle_socket_does_not_tell_the_flight_software_about_a_fault(sensor_server):
+    from gnc_client.truth.plant_server import PlantSession
+    from gnc_client.vehicle_client import InProcessVehicle
+
+    scene = faulted(lidar={"mode": "fail", "start_s": 1.0})
+    session = PlantSession(scene, lambda run_seed: SensorLink(sensor_server, run_seed=run_seed))
+    vehicle = InProcessVehicle(session)
+    try:
+        r = vehicle.reset(4)
+        q = r["handover"]["attitude_wxyz"]
+        steps = [vehicle.step(150.0, 1.0, attitude_wxyz=q) for _ in range(3)]
+    finally:
+        vehicle.close()
+    assert all(e["kind"] not in ("fault", "fault_end") for m in steps for e in m.events)
+    assert [e["kind"] for e in session.truth_events] == ["fault"]
+    assert any(d["sensor"] == "lidar" and d["dropout"] == FAILED_REASON for m in steps for d in m.dropouts)

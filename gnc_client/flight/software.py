@@ -32,6 +32,7 @@ from ..dynamics import GravityModel, ThrustCommand, gravitational_acceleration_m
 from ..guidance import GfoldPlanner
 from ..guidance.to_gate import problem_to_gate
 from ..nav_block import NavigationBlock
+from ..navigation.sensor_health import SensorExpectation, SensorHealthMonitor
 from ..star_tracker import StarTrackerParams
 from .hda_cycle import HdaCycle
 
@@ -157,6 +158,7 @@ class ReferenceFlightSoftware:
         self.controller = Controller(self.controller_params, self.nominal, self.gravity)
         self.state = FlightState(t_s=float(reset["t_s"]), target_m=self.nominal_target_m.copy(),
                                  mass_estimate_kg=self.nominal.wet_mass_kg, next_hda_t_s=float(reset["t_s"]))
+        self.health = SensorHealthMonitor(self._health_expectations(), start_t_s=float(reset["t_s"]))
         self.event("phase", phase="initialise", seed=seed, estimate_position_m=self.nav.estimate().position_m)
         prior = self._load_prior_map()
         self.hda.sunlit_cells(prior)
@@ -165,6 +167,28 @@ class ReferenceFlightSoftware:
         if not self._plan(reason="initial plan to the nominal site"):
             self.event("warning", reason="no initial plan: holding attitude until a re-plan succeeds")
         self.event("phase", phase="approach")
+
+    def _health_expectations(self) -> dict:
+        """What each enabled sensor should deliver, for the health monitor (rates, full scale, reach)."""
+        s = self.scene
+        out = {}
+        for name in SENSORS:
+            sec = getattr(s.sensors, name)
+            if not sec.enabled:
+                continue
+            if name == "lidar":
+                out[name] = SensorExpectation(1.0 / sec.rate_hz, "lidar", range_max_m=float(sec.range_max_m))
+            else:
+                bits = self.models.get(name, {}).get("bits")
+                full = float(2 ** int(bits) - 1) if name == "camera" and bits else None
+                out[name] = SensorExpectation(1.0 / sec.rate_hz, "imager", full_scale=full)
+        if s.sensors.star_tracker.enabled:
+            out["star_tracker"] = SensorExpectation(1.0 / s.sensors.star_tracker.rate_hz, "attitude")
+        return out
+
+    def _health(self, events: list) -> None:
+        for ev in events:
+            self.sink.event({**ev, "t_s": round(float(ev["t_s"]), 6)})
 
     def _load_prior_map(self):
         """The orbital reconnaissance map of the approach, if navigation uses it; or None."""
@@ -245,8 +269,11 @@ class ReferenceFlightSoftware:
         for answer in meas.star_tracker:
             with self.timer("navigation.star_tracker"):
                 sample = _StarAnswer(answer["t_s"], answer["attitude_wxyz"], answer.get("reason", ""))
-                self.nav.star_tracker(answer["t_s"], sample, self.star_tracker_params.covariance_scene)
+                self._health(self.health.attitude(sample.t_s, sample.attitude_wxyz, sample.reason))
+                if self.health.usable("star_tracker") or sample.attitude_wxyz is None:
+                    self.nav.star_tracker(answer["t_s"], sample, self.star_tracker_params.covariance_scene)
         self._ingest(meas.frames, meas.dropouts)
+        self._health(self.health.tick(st.t_s))
         for ev in self.nav.drain_events():
             self.sink.event(ev)
         self._follow_site()
@@ -269,12 +296,19 @@ class ReferenceFlightSoftware:
         for name in SENSORS:
             if name in missing:
                 d = missing[name]
+                t = float(d.get("t_s", self.t_s))
                 self.event("dropout", sensor=name, reason=d["dropout"])
-                self.nav.frame(name, float(d.get("t_s", self.t_s)), None)
+                if name in self.health.sensors:
+                    self._health(self.health.dropout(name, t, d["dropout"]))
+                self.nav.frame(name, t, None)
             frame = by_sensor.get(name)
             if frame is None:
                 continue
             t = float(frame.t_s)
+            if not self._healthy(name, t, frame):
+                # a sensor the monitor holds failed, stuck or blind: its frames are not fused
+                self.nav.frame(name, t, None)
+                continue
             self.latest_frames[name] = (t, frame, self.nav.estimate())
             self.sink.sensor_frame(name, t, frame, self.models.get(name))
             with self.timer(f"navigation.{name}"):
@@ -284,6 +318,19 @@ class ReferenceFlightSoftware:
                 self.lidar_clouds.append(transform_points(T, np.asarray(frame.points_m, dtype=float)))
                 del self.lidar_clouds[:-5]
             self._keep_samples(name, frame)
+
+    def _healthy(self, name: str, t_s: float, frame) -> bool:
+        if name not in self.health.sensors:
+            return True
+        if name == "lidar":
+            ranges = frame.ranges_m
+            if ranges is None:
+                pts = np.zeros((0, 3)) if frame.points_m is None else np.asarray(frame.points_m, dtype=np.float64)
+                ranges = np.linalg.norm(pts, axis=1)
+            self._health(self.health.lidar(t_s, ranges))
+        elif frame.image is not None:
+            self._health(self.health.image(name, t_s, frame.image))
+        return self.health.usable(name)
 
     def _keep_samples(self, name: str, frame) -> None:
         """Sample frames for the report: at the gate and at a few altitudes on the way down."""

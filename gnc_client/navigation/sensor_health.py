@@ -185,6 +185,11 @@ class SensorHealthMonitor:
         self._pending: list = []       # a recovery from failed, found on arrival, reported with that call's events
 
     # ------------------------------------------------------------------ queries
+    @property
+    def sensors(self) -> tuple:
+        """The names of the sensors watched."""
+        return tuple(self._sensors)
+
     def modes(self, sensor: str) -> set:
         """The sensor's present fault modes (empty: healthy)."""
         s = self._get(sensor)

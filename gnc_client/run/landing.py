@@ -85,7 +85,9 @@ class LandingRun:
         cmd = fsw.command()
         with BlockTimer(self.block_wall_s, "plant (socket)" if self.plant_blocks is None else "plant.step"):
             meas = self.vehicle.step(cmd.thrust_N, self.dt_s, attitude_wxyz=cmd.attitude_wxyz)
-        for ev in meas.events:          # the plant's own events (the engine, faults)
+        for ev in self.truth.new_events():      # injected faults: the run's record, not the software's
+            self.recorder.event(ev)
+        for ev in meas.events:          # the plant's events the flight software sees (the engine)
             self.recorder.event(ev)
             if ev.get("kind") == "engine" and "fuel exhausted" in str(ev.get("reason")) and not self.failure_reason:
                 self.failure_reason = "fuel exhausted"

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..truth.truth_log import TRUTH_COLUMNS
+from ..truth.truth_log import TRUTH_COLUMNS, events_path
 
 _WIDTH = len(TRUTH_COLUMNS)
 _ROW_BYTES = 8 * _WIDTH
@@ -22,10 +22,22 @@ class TruthFeed:
     def __init__(self):
         self._rows: list[np.ndarray] = []
         self._given = 0
+        self._events_given = 0
 
     def reset(self) -> None:
         self._rows = []
         self._given = 0
+        self._events_given = 0
+
+    def _all_events(self) -> list:
+        raise NotImplementedError
+
+    def new_events(self) -> list:
+        """The plant's truth-side events (injected faults) since the last call, for the records."""
+        events = self._all_events()
+        out = events[self._events_given:]
+        self._events_given = len(events)
+        return out
 
     def _pull(self) -> None:
         raise NotImplementedError
@@ -53,6 +65,9 @@ class MemoryTruthFeed(TruthFeed):
         rows = self.log.rows_list()
         self._rows.extend(rows[len(self._rows):])
 
+    def _all_events(self) -> list:
+        return self.log.events
+
 
 class FileTruthFeed(TruthFeed):
     """Reads whole rows as they are appended (the plant truncates the file at each reset)."""
@@ -62,12 +77,23 @@ class FileTruthFeed(TruthFeed):
         self.path = Path(path)
         self._file = None
         self._partial = b""
+        self._events: list = []
 
     def reset(self) -> None:
         super().reset()
         self.close()
         self._file = open(self.path, "rb")
         self._partial = b""
+        self._events = []
+
+    def _all_events(self) -> list:
+        import json
+
+        p = events_path(self.path)
+        if p.exists():
+            lines = p.read_text(encoding="utf-8").splitlines()
+            self._events = [json.loads(line) for line in lines if line.strip()]
+        return self._events
 
     def _pull(self) -> None:
         if self._file is None:

@@ -272,7 +272,11 @@ class PlantSession:
         stars = [{"t_s": float(t), "attitude_wxyz": None if q is None else [float(x) for x in q], "reason": reason}
                  for t, q, reason in r.star_tracker]
         # fault onsets are the run's record, not news for the flight software: kept here, not sent
-        self.truth_events += [e for e in r.events if e["kind"] in TRUTH_EVENT_KINDS]
+        truth_events = [e for e in r.events if e["kind"] in TRUTH_EVENT_KINDS]
+        self.truth_events += truth_events
+        if self.truth_log is not None:
+            for e in truth_events:
+                self.truth_log.event(e)
         fields: dict[str, Any] = {"landed": bool(r.landed),
                                   "events": [e for e in r.events if e["kind"] not in TRUTH_EVENT_KINDS]}
         if self.plant.failure_reason:

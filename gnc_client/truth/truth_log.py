@@ -23,21 +23,39 @@ def truth_row(state, altitude_m: float) -> np.ndarray:
                            state.angular_velocity_rad_per_s, [state.mass_kg, state.thrust_N, altitude_m]]).astype("<f8")
 
 
+def events_path(path: str | Path) -> Path:
+    """Where a truth log at ``path`` keeps the plant's truth-side events (JSON lines)."""
+    p = Path(path)
+    return p.with_name(p.stem + "_events.jsonl")
+
+
 class TruthLog:
-    """Rows in memory, and in ``path`` when given (flushed each row, so a reader sees whole rows)."""
+    """Rows in memory, and in ``path`` when given (flushed each row, so a reader sees whole rows);
+    the plant's truth-side events (injected faults) likewise, in :func:`events_path`."""
 
     def __init__(self, path: str | Path | None = None):
         self.path = Path(path) if path is not None else None
         self._rows: list[np.ndarray] = []
+        self.events: list[dict] = []
         self._file = None
+        self._events_file = None
 
     def start(self) -> None:
         """A new run: forget the rows of the last one (and truncate the file)."""
         self._rows = []
+        self.events = []
         if self.path is not None:
-            if self._file is not None:
-                self._file.close()
+            self.close()
             self._file = open(self.path, "wb")
+            self._events_file = open(events_path(self.path), "w", encoding="utf-8")
+
+    def event(self, record: dict) -> None:
+        import json
+
+        self.events.append(dict(record))
+        if self._events_file is not None:
+            self._events_file.write(json.dumps(record, default=float) + "\n")
+            self._events_file.flush()
 
     def append(self, row: np.ndarray) -> None:
         row = np.ascontiguousarray(row, "<f8").reshape(_WIDTH)
@@ -54,9 +72,11 @@ class TruthLog:
         return np.array(self._rows, dtype="<f8").reshape(-1, _WIDTH)
 
     def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        for name in ("_file", "_events_file"):
+            f = getattr(self, name)
+            if f is not None:
+                f.close()
+                setattr(self, name, None)
 
 
 def read_truth_log(path: str | Path) -> np.ndarray:

@@ -201,7 +201,7 @@ def test_star_tracker_feeds_the_filter_and_its_failure_is_logged_once(server):
             run.recorder.event = events.append
             run.reset(21)
             err_at_fail = None
-            for _ in range(TICKS):
+            for _ in range(60):     # past the monitor's three silent periods after the failure
                 run.step()
                 if err_at_fail is None and run.t_s >= 3.0:
                     err_at_fail = _attitude_error_rad(run)
@@ -211,8 +211,12 @@ def test_star_tracker_feeds_the_filter_and_its_failure_is_logged_once(server):
     err_off, counts_off, _ = results["off"]
     assert counts_on["attitude"]["accepted"] >= 5 and "attitude" not in counts_off
     assert err_on < 60 * arcsec < err_off
-    outages = [e for e in events_on if e.get("sensor") == "star_tracker"]
+    outages = [e for e in events_on if e.get("sensor") == "star_tracker" and e["kind"] == "dropout"]
     assert len(outages) == 1 and "failed" in outages[0]["reason"] and outages[0]["t_s"] >= 3.0
+    # the health monitor names the silence once, a few periods after the last answer
+    faults = [e for e in events_on if e["kind"] == "sensor_fault"]
+    assert [(e["sensor"], e["mode"]) for e in faults] == [("star_tracker", "failed")]
+    assert 3.0 <= faults[0]["t_s"] <= 3.0 + 4.0 / base.sensors.star_tracker.rate_hz
 
 
 def test_hda_images_look_at_the_target_and_the_camera_keeps_to_sunlit_ground(server):
@@ -249,3 +253,34 @@ def test_hda_images_look_at_the_target_and_the_camera_keeps_to_sunlit_ground(ser
     assert not any(b.sensor == "camera" for b in dark_maps.blocks)
     assert 0 < lit_maps.info["camera_cells_sunlit"] <= lit_maps.info["camera_cells_seen"]
     assert np.isfinite(lit_maps.rock_density_camera[lit_maps.camera_valid]).mean() > 0.5
+
+
+def test_the_flight_software_detects_a_lidar_that_never_came_on_and_flies_on(server):
+    """The IM-1 case: the plant fails the Lidar from the start. The flight software is not told;
+    its health monitor finds it from the measurements and says so once; the filter flies on
+    without a Lidar update and says how much less it knows; the plant's own record of the fault
+    stays beside it."""
+    from scenes.schema import LidarFault
+
+    base = load_scene(SCENE)
+    lidar = dataclasses.replace(base.sensors.lidar, fault=LidarFault(mode="fail"))
+    scene = dataclasses.replace(base, sensors=dataclasses.replace(base.sensors, lidar=lidar))
+    with Landing(server, scene=scene) as run:
+        events = []
+        run.recorder.event = events.append
+        run.reset(9)
+        for _ in range(TICKS):
+            run.step()
+        counts = run.fsw.nav.update_counts()
+        health = run.fsw.health.modes("lidar")
+    faults = [e for e in events if e["kind"] == "sensor_fault"]
+    assert [(e["sensor"], e["mode"]) for e in faults] == [("lidar", "failed")]
+    assert faults[0]["t_s"] <= 4.0 / base.sensors.lidar.rate_hz      # three silent periods, and one more
+    assert "failed" in health
+    assert not counts.get("dem_fix", {}).get("accepted") and not counts.get("velocity", {}).get("accepted")
+    sigma_z = rows(run, "sigma_z_m")
+    assert sigma_z[-1] > sigma_z[0]                     # no altimetry: the vertical sigma grows, honestly
+    plant_record = [e for e in events if e["kind"] == "fault"]
+    assert plant_record == [{"t_s": 0.0, "kind": "fault", "sensor": "lidar", "mode": "fail", "start_s": 0.0,
+                             "end_s": plant_record[0]["end_s"]}]
+    assert not run.done

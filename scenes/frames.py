@@ -38,79 +38,15 @@ import numpy as np
 
 from .bodies import Body
 
-# ---------------------------------------------------------------------------
-# Quaternions (wxyz, Hamilton convention, active rotation)
-
-
-def quat_normalize(q_wxyz) -> np.ndarray:
-    q = np.asarray(q_wxyz, dtype=float)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    if np.any(n == 0) or not np.all(np.isfinite(n)):
-        raise ValueError(f"quaternion {q!r} has zero or non-finite norm")
-    return q / n
-
-
-def quat_multiply(q1_wxyz, q2_wxyz) -> np.ndarray:
-    """Hamilton product q1 * q2 (apply q2 first, then q1). Broadcasts."""
-    w1, x1, y1, z1 = np.moveaxis(np.asarray(q1_wxyz, dtype=float), -1, 0)
-    w2, x2, y2, z2 = np.moveaxis(np.asarray(q2_wxyz, dtype=float), -1, 0)
-    return np.stack(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ],
-        axis=-1,
-    )
-
-
-def quat_conjugate(q_wxyz) -> np.ndarray:
-    q = np.asarray(q_wxyz, dtype=float).copy()
-    q[..., 1:] *= -1.0
-    return q
-
-
-def quat_to_matrix(q_wxyz) -> np.ndarray:
-    """Rotation matrix of a unit quaternion (normalised first). Broadcasts."""
-    w, x, y, z = np.moveaxis(quat_normalize(q_wxyz), -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        -2,
-    )
-
-
-def matrix_to_quat(R) -> np.ndarray:
-    """Unit quaternion (w >= 0) of a rotation matrix (Shepperd's method)."""
-    R = np.asarray(R, dtype=float)
-    if R.shape != (3, 3):
-        raise ValueError(f"rotation matrix must be 3x3, got shape {R.shape}")
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = [(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s]
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = [(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = [(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s]
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0 else -q
-
-
-def axis_angle_to_quat(axis, angle_rad: float) -> np.ndarray:
-    a = np.asarray(axis, dtype=float)
-    a = a / np.linalg.norm(a)
-    return np.concatenate([[math.cos(angle_rad / 2)], math.sin(angle_rad / 2) * a])
+# Quaternions and SO(3): written once, in scenes/rotations.py (re-exported here with the frames)
+from .rotations import (  # noqa: E402,F401
+    axis_angle_to_quat,
+    matrix_to_quat,
+    quat_conjugate,
+    quat_multiply,
+    quat_normalize,
+    quat_to_matrix,
+)
 
 
 # ---------------------------------------------------------------------------

@@ -52,6 +52,8 @@ from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
+
+from scenes.rotations import skew
 import scipy.linalg
 
 from .problem import GfoldProblem
@@ -85,10 +87,6 @@ class ModelKey:
         return ModelKey(problem.intervals, problem.discretization,
                         problem.glide_slope_deg is not None, problem.speed_max_m_per_s is not None,
                         problem.pointing_max_deg is not None)
-
-
-def skew(w: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
 
 
 def continuous_matrices(planet_rate_rad_per_s) -> tuple[np.ndarray, np.ndarray]:

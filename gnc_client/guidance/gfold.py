@@ -53,8 +53,9 @@ from dataclasses import dataclass
 import cvxpy as cp
 import numpy as np
 
-from scenes.rotations import skew
 import scipy.linalg
+
+from scenes.rotations import skew
 
 from .problem import GfoldProblem
 from .result import GuidanceResult, _frozen, failed_result

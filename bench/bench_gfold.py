@@ -28,8 +28,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import gnc_client.guidance.gfold as gfold  # noqa: E402
-from gnc_client.guidance import GfoldPlanner, ModelKey, load_problem  # noqa: E402
+import gnc_client.flight.guidance.gfold as gfold  # noqa: E402
+from gnc_client.flight.guidance import GfoldPlanner, ModelKey, load_problem  # noqa: E402
 
 
 def bench(n: int, repeats: int) -> dict[str, float]:

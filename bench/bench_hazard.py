@@ -23,11 +23,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from gnc_client.hazard import (GridSpec, HdaParams, ImageObservation, LanderParams, ReachParams,  # noqa: E402
+from gnc_client.flight.hazard import (GridSpec, HdaParams, ImageObservation, LanderParams, ReachParams,  # noqa: E402
                                assess, default_rules, evaluate, fit_planes_lmeds, fit_planes_ls, fuse_safety,
                                grid_points, reachability_map, science_map, select_target)
-from gnc_client.hazard.camera import camera_variance_map, detect_blocks_shadow  # noqa: E402
-from gnc_client.hazard.thermal import detect_blocks_thermal, thermal_variance_map  # noqa: E402
+from gnc_client.flight.hazard.camera import camera_variance_map, detect_blocks_shadow  # noqa: E402
+from gnc_client.flight.hazard.thermal import detect_blocks_thermal, thermal_variance_map  # noqa: E402
 
 CELL = 0.5
 N_CELLS = 256
@@ -247,9 +247,9 @@ def main() -> None:
     if args.gfold:
         from dataclasses import replace
 
-        from gnc_client.guidance import load_problem
-        from gnc_client.hazard import gfold_agreement
-        from gnc_client.hazard.reachability import classify, reach_distance, reach_ellipse
+        from gnc_client.flight.guidance import load_problem
+        from gnc_client.flight.hazard import gfold_agreement
+        from gnc_client.flight.hazard.reachability import classify, reach_distance, reach_ellipse
 
         prob = load_problem(ROOT / "scenes" / "guidance" / "enceladus_terminal_descent.toml")
         prob = replace(prob, intervals=30)

@@ -21,10 +21,10 @@ import time  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gnc_client.navigation import ekf_slam as E  # noqa: E402
-from gnc_client.navigation import features as F  # noqa: E402
-from gnc_client.navigation import models as M  # noqa: E402
-from gnc_client.navigation.geometry import matrix_to_quat, transform  # noqa: E402
+from gnc_client.flight.navigation import ekf_slam as E  # noqa: E402
+from gnc_client.flight.navigation import features as F  # noqa: E402
+from gnc_client.flight.navigation import models as M  # noqa: E402
+from gnc_client.flight.navigation.geometry import matrix_to_quat, transform  # noqa: E402
 
 FRAME_BUDGET_S = 0.5   # 2 Hz camera
 

@@ -8,8 +8,8 @@ Navigation here is a strapdown integration of the IMU from the handover, with th
 attitude when it answers and the Lidar as an altimeter over the target's ground; it has no
 terrain-relative horizontal fixes, so the touchdown lies about the handover's horizontal error
 from the target. Guidance is the reference flight software's: G-FOLD from the estimate to the
-terminal gate above the nominal target (``gnc_client.guidance.to_gate``), re-planned every
-``[guidance] replan_period_s``, and ``gnc_client.control.Controller`` following the plan and
+terminal gate above the nominal target (``gnc_client.flight.guidance.to_gate``), re-planned every
+``[guidance] replan_period_s``, and ``gnc_client.flight.control.Controller`` following the plan and
 flying the terminal descent. Prints the episode's return and the plant's verdict.
 """
 from __future__ import annotations
@@ -24,10 +24,10 @@ import numpy as np
 
 import tigerstripe.gym as tg
 from gnc_client.attitude import quat_from_rotvec, quat_multiply, quat_rotate
-from gnc_client.control import Controller, ControllerParams, ReferenceTrajectory, terminal_gate_point_m
+from gnc_client.flight.control import Controller, ControllerParams, ReferenceTrajectory, terminal_gate_point_m
 from gnc_client.dynamics import GravityModel, VehicleParams, non_thrust_acceleration_m_per_s2
-from gnc_client.guidance import GfoldPlanner
-from gnc_client.guidance.to_gate import problem_to_gate
+from gnc_client.flight.guidance import GfoldPlanner
+from gnc_client.flight.guidance.to_gate import problem_to_gate
 
 
 class StrapdownNavigator:

@@ -35,7 +35,7 @@ bounds are the *effective* (axial, net) thrust of the vehicle: engines canted
 by ``cant`` from the thrust axis must produce ``|T| / cos(cant)`` along their
 own axes, and Isp refers to that engine-axis thrust. With ``cant_deg = 0``
 this is the usual ``1/(Isp g0)``. The same convention is used by
-:mod:`gnc_client.guidance.problem` (``alpha / cos(cant)``).
+:mod:`gnc_client.flight.guidance.problem` (``alpha / cos(cant)``).
 
 Attitude
 --------

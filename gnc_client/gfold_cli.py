@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from gnc_client.guidance.problem import KEY_DOCS, GfoldProblemError, load_problem
+from gnc_client.flight.guidance.problem import KEY_DOCS, GfoldProblemError, load_problem
 
 
 def build_parser(prog: str = "tigerstripe gfold") -> argparse.ArgumentParser:
@@ -61,14 +61,14 @@ def main_gfold(argv: list[str] | None = None, prog: str = "tigerstripe gfold") -
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
 
-    from gnc_client.guidance.gfold import solve_gfold  # heavy import after validation
+    from gnc_client.flight.guidance.gfold import solve_gfold  # heavy import after validation
 
     res = solve_gfold(problem)
     plot_path = args.plot
     if plot_path is None and not args.json:
         plot_path = args.problem.with_suffix(".png")
     if plot_path is not None:
-        from gnc_client.guidance.plot import plot_result
+        from gnc_client.flight.guidance.plot import plot_result
 
         try:
             plot_result(res, problem, plot_path)

@@ -40,7 +40,7 @@ import numpy as np
 
 from scenes.frames import matrix_to_quat, quat_to_matrix
 
-from .navigation.geometry import so3_exp
+from .flight.navigation.geometry import so3_exp
 
 ARCSEC_RAD = math.pi / (180.0 * 3600.0)
 

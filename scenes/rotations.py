@@ -3,7 +3,7 @@
 ``q_a_b`` rotates *b* vectors into frame *a* (``v_a = R(q) v_b``); ``q_scene_body`` is the body
 attitude. Attitude errors are *global* (scene-frame) rotation vectors, ``R_true = Exp(dtheta)
 R_est``. :mod:`scenes.frames` (frames and transforms), :mod:`gnc_client.attitude` (the lander's
-kinematics) and :mod:`gnc_client.navigation.geometry` (the filter's) import from here. The
+kinematics) and :mod:`gnc_client.flight.navigation.geometry` (the filter's) import from here. The
 quaternion functions broadcast over leading dimensions; the SO(3) ones take one 3-vector or 3x3.
 """
 from __future__ import annotations

@@ -15,7 +15,7 @@ import numpy as np
 
 from scenes.frames import invert_transform, matrix_to_quat, quat_to_matrix, transform_points
 
-from .. import hazard as hda
+from . import hazard as hda
 from ..client import RemoteError
 
 # Imagers whose HDA frame is gimballed onto the target (the Lidar always is).

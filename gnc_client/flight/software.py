@@ -27,12 +27,12 @@ from scenes.seeding import subsystem_rng
 
 from ..attitude import attitude_from_axis_and_heading
 from ..client import RemoteError
-from ..control import Controller, ControllerParams, ReferenceTrajectory, terminal_gate_point_m
+from .control import Controller, ControllerParams, ReferenceTrajectory, terminal_gate_point_m
 from ..dynamics import GravityModel, ThrustCommand, gravitational_acceleration_m_per_s2, nominal_vehicle
-from ..guidance import GfoldPlanner
-from ..guidance.to_gate import problem_to_gate
-from ..nav_block import NavigationBlock
-from ..navigation.sensor_health import SensorExpectation, SensorHealthMonitor
+from .guidance import GfoldPlanner
+from .guidance.to_gate import problem_to_gate
+from .nav_block import NavigationBlock
+from .navigation.sensor_health import SensorExpectation, SensorHealthMonitor
 from ..star_tracker import StarTrackerParams
 from .hda_cycle import HdaCycle
 

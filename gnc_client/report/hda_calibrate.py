@@ -39,9 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..hazard import HdaParams, LanderParams
-from ..hazard.fuzzy import default_rules, evaluate, fuse_safety
-from ..hazard.maps import hazard_margin_safety
+from ..flight.hazard import HdaParams, LanderParams
+from ..flight.hazard.fuzzy import default_rules, evaluate, fuse_safety
+from ..flight.hazard.maps import hazard_margin_safety
 from .hda_stats import nav_error_fn, cycle_scores, runs_have_hazard_dirs
 
 #: sensor -> (variance map, valid mask, rock density map, rule base, HdaParams field)
@@ -101,7 +101,7 @@ def camera_frame_median(npz: dict, footprint_radius_m: float = 2.0) -> float | N
         return float(npz["info_camera_variance_frame_median"])
     if not all(k in npz for k in ("camera_image", "camera_T_scene_sensor", "camera_intrinsics_px")):
         return None
-    from ..hazard.camera import ImageObservation, camera_variance_image, robust_median
+    from ..flight.hazard.camera import ImageObservation, camera_variance_image, robust_median
 
     fx, fy, cx, cy = (float(v) for v in npz["camera_intrinsics_px"])
     obs = ImageObservation(np.asarray(npz["camera_image"], float), fx, fy, cx, cy, npz["camera_T_scene_sensor"])

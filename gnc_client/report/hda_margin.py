@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..hazard.maps import hazard_margin_safety
+from ..flight.hazard.maps import hazard_margin_safety
 from .hda_stats import _altitudes, nav_error_fn, cycle_scores, registration_shift_cells, runs_have_hazard_dirs
 
 DETECTION_MIN = 0.99

@@ -12,7 +12,7 @@ import numpy as np
 from scenes.frames import quat_to_matrix
 
 from ..client import RemoteError
-from ..navigation.geometry import so3_log
+from ..flight.navigation.geometry import so3_log
 from ..truth.truth_log import TRUTH_COLUMNS
 
 

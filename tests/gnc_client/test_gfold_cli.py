@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from gnc_client.gfold_cli import main_gfold
-from gnc_client.guidance import GfoldProblemError, load_problem
+from gnc_client.flight.guidance import GfoldProblemError, load_problem
 
 REPO = Path(__file__).resolve().parents[2]
 

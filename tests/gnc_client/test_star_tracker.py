@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from gnc_client.navigation.geometry import so3_log
+from gnc_client.flight.navigation.geometry import so3_log
 from gnc_client.star_tracker import ARCSEC_RAD, R_body_tracker, StarTracker, StarTrackerParams
 from scenes.frames import axis_angle_to_quat, quat_to_matrix
 from scenes.schema import SceneError, parse_scene

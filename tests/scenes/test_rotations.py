@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 import gnc_client.attitude as attitude
-import gnc_client.navigation.geometry as geometry
+import gnc_client.flight.navigation.geometry as geometry
 import scenes.frames as frames
 import scenes.rotations as R
 

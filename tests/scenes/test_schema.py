@@ -166,7 +166,7 @@ def test_cli_error_has_no_traceback(tmp_path):
 
 
 def test_hda_variance_scales_default_to_the_hazard_block_defaults():
-    from gnc_client.hazard import HdaParams
+    from gnc_client.flight.hazard import HdaParams
     from scenes.schema import Hda
     assert Hda().camera_variance_max == HdaParams().camera_variance_max
     assert Hda().thermal_variance_max == HdaParams().thermal_variance_max

@@ -11,7 +11,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from gnc_client import hazard as hda
+from gnc_client.flight import hazard as hda
 from gnc_client.client import TruthClient
 from gnc_client.embedded_server import ServerAddress
 from gnc_client.flight.hda_cycle import hda_dither_offsets_rad

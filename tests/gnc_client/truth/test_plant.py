@@ -184,10 +184,8 @@ def test_the_flight_software_flies_a_vehicle_it_does_not_know(sensor_server):
 
 # ---------------------------------------------------------------------- import rules
 TRUTH = ROOT / "gnc_client" / "truth"
-FLIGHT_MODULES = ("gnc_client.flight", "gnc_client.navigation", "gnc_client.hazard", "gnc_client.guidance",
-                  "gnc_client.control", "gnc_client.nav_block", "gnc_client.vehicle_client")
-FLIGHT_FILES = [ROOT / "gnc_client" / p for p in ("flight", "navigation", "hazard", "guidance", "control.py",
-                                                   "nav_block.py", "vehicle_client.py")]
+FLIGHT_MODULES = ("gnc_client.flight", "gnc_client.vehicle_client")
+FLIGHT_FILES = [ROOT / "gnc_client" / "flight", ROOT / "gnc_client" / "vehicle_client.py"]
 
 
 def imported_modules(path: Path, package: str) -> set[str]:
@@ -231,6 +229,6 @@ def test_the_flight_software_never_imports_the_truth_side():
 
 def test_the_import_check_sees_a_forbidden_import(tmp_path):
     bad = tmp_path / "bad.py"
-    bad.write_text("from ..navigation import fusion\nimport gnc_client.hazard.maps\n")
+    bad.write_text("from ..flight.navigation import fusion\nimport gnc_client.flight.hazard.maps\n")
     mods = imported_modules(bad, "gnc_client.truth")
-    assert "gnc_client.navigation.fusion" in mods and "gnc_client.hazard.maps" in mods
+    assert "gnc_client.flight.navigation.fusion" in mods and "gnc_client.flight.hazard.maps" in mods

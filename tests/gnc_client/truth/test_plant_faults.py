@@ -196,7 +196,7 @@ def test_a_scene_file_with_a_fault_table_flies_it_and_a_capture_of_a_failed_sens
 def test_the_health_monitor_finds_each_plant_fault_in_what_the_plant_delivers(sensor_server):
     """The truth side's faults, seen only through the measurements: the flight software's monitor
     names each one, and nothing on the healthy sensors."""
-    from gnc_client.navigation.sensor_health import SensorExpectation, SensorHealthMonitor
+    from gnc_client.flight.navigation.sensor_health import SensorExpectation, SensorHealthMonitor
 
     s = small()
     scene = faulted(star_tracker_on=True, lidar={"mode": "fail"},

@@ -1,9 +1,10 @@
 """Point-to-plane ICP between consecutive Lidar clouds (the velocity aid).
 
-Written on scipy's cKDTree rather than open3d: open3d-cpu 0.18 does not import on a machine
-without ``libusb-1.0`` (it links it for the RealSense reader), and the filter only needs the
-rigid transform plus its information matrix, which the point-to-plane normal equations give
-directly.
+Written on scipy's cKDTree rather than open3d's ``registration_icp``: open3d 0.20's ICP is not
+bit-reproducible (its parallel reductions give a different transform from run to run on the same
+clouds, with ``OMP_NUM_THREADS=1`` too), and a run must give the same bytes for the same seed.
+The filter needs the rigid transform and its information matrix, which the point-to-plane
+normal equations give directly.
 """
 from __future__ import annotations
 

@@ -86,7 +86,8 @@ class HdaCycle:
         retarget = hda.RetargetParams(margin=s.hda.retarget_margin, min_clearance_m=s.hda.min_clearance_m,
                                       nominal_target_xy_m=(float(fsw.nominal_target_m[0]),
                                                            float(fsw.nominal_target_m[1])),
-                                      max_divert_m=s.hda.max_divert_m)
+                                      max_divert_m=s.hda.max_divert_m, preference=s.hda.site_preference,
+                                      closer_by_m=s.hda.closer_by_m)
         self.params = hda.HdaParams(reach=reach, retarget=retarget, camera_variance_max=s.hda.camera_variance_max,
                                     camera_variance_max_x_median=s.hda.camera_variance_max_x_median,
                                     thermal_variance_max=s.hda.thermal_variance_max,

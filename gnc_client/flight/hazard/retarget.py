@@ -22,6 +22,13 @@ target is kept while it is still a candidate, unless the best site beats it
 by ``margin`` (relative) and lies more than ``min_move_m`` away.  Every
 decision carries a reason string for the event log; with no candidate at all
 the decision is "no safe site known" and the current target is kept.
+
+``preference = "nominal"`` puts the mission first: the landing is meant for the science target
+(``nominal_target_xy_m``), so every candidate with the room the lander needs
+(``min_clearance_m``) is good enough, and the best site is the candidate nearest the nominal
+target (ties to the larger score). The current target is kept while it is a candidate, unless a
+candidate lies ``closer_by_m`` nearer the nominal target; an unsafe current target moves to the
+candidate nearest the nominal target. ``preference = "room"`` is the score above.
 """
 from __future__ import annotations
 
@@ -33,6 +40,9 @@ import numpy as np
 from .fuzzy import RuleSet, default_rules, evaluate
 from .maps import HazardMaps
 from .reachability import CLASS_NAMES, R
+
+
+PREFERENCES = ("room", "nominal")
 
 
 @dataclass(frozen=True)
@@ -52,8 +62,20 @@ class RetargetParams:
     # retargets, each to the best site of a map centred on the last, walked 109 m away.
     nominal_target_xy_m: tuple[float, float] | None = None
     max_divert_m: float = float("inf")
+    # "room": the centre of the largest good area (the score); "nominal": the candidate nearest
+    # the nominal target (needs nominal_target_xy_m), with min_clearance_m as the room needed
+    preference: str = "room"
+    # "nominal": a safe target gives way only to a candidate this much nearer the nominal target
+    # (less is within the navigation error, and each move costs a re-plan)
+    closer_by_m: float = 2.0
 
     def __post_init__(self) -> None:
+        if self.preference not in PREFERENCES:
+            raise ValueError(f"RetargetParams.preference must be one of {list(PREFERENCES)}, got {self.preference!r}")
+        if self.preference == "nominal" and self.nominal_target_xy_m is None:
+            raise ValueError("RetargetParams.preference 'nominal' needs nominal_target_xy_m")
+        if not (self.closer_by_m >= 0 and np.isfinite(self.closer_by_m)):
+            raise ValueError(f"RetargetParams.closer_by_m must be finite and >= 0, got {self.closer_by_m!r}")
         if not (self.max_divert_m >= 0):
             raise ValueError(f"RetargetParams.max_divert_m must be >= 0, got {self.max_divert_m!r}")
         if self.nominal_target_xy_m is not None and not (
@@ -191,11 +213,16 @@ def select_target(maps: HazardMaps, current_target_m, params: RetargetParams = R
             why += ")"
         return keep(f"no safe site known: {why}; keeping current target", False)
 
-    # Best site: highest score; ties go to the site nearest the current target.
     xs, ys = grid.cell_centres_m()
-    dist = np.hypot(xs[None, :] - cur[0], ys[:, None] - cur[1])
     span = float(np.hypot(*grid.shape) * grid.cell_m)
-    flat = np.argmax(np.where(cand, score - 1e-9 * dist / span, -np.inf))
+    if params.preference == "nominal":
+        # Best site: the candidate nearest the nominal target; ties go to the larger score.
+        to_nominal = _distance_to_nominal_m(params, xs[None, :], ys[:, None])
+        flat = np.argmin(np.where(cand, to_nominal - 1e-9 * score / max(float(score.max()), 1e-12), np.inf))
+    else:
+        # Best site: highest score; ties go to the site nearest the current target.
+        dist = np.hypot(xs[None, :] - cur[0], ys[:, None] - cur[1])
+        flat = np.argmax(np.where(cand, score - 1e-9 * dist / span, -np.inf))
     bi, bj = np.unravel_index(flat, score.shape)
     best_xy = grid.centre_of(bi, bj)
     z = maps.elevation_m[bi, bj]
@@ -215,6 +242,16 @@ def select_target(maps: HazardMaps, current_target_m, params: RetargetParams = R
         why = _why_not(maps, ci, cj, params, cur_clear, use_reach=cur_reach, goodness=cur_g)
         return RetargetDecision(best, f"current target unsafe ({why}); retarget to {best_txt}", True, True,
                                 b_score, 0.0, b_clear, b_g)
+    if params.preference == "nominal":
+        cur_d = float(_distance_to_nominal_m(params, cur[0], cur[1]))
+        best_d = float(_distance_to_nominal_m(params, best[0], best[1]))
+        if best_d < cur_d - params.closer_by_m and move > params.min_move_m:
+            return RetargetDecision(best, f"a safe site {cur_d - best_d:.1f} m nearer the nominal target "
+                                          f"({best_d:.1f} m from it); retarget {move:.1f} m to {best_txt}",
+                                    True, True, b_score, cur_score, b_clear, b_g)
+        return keep(f"current target still safe ({cur_d:.1f} m from the nominal target, clearance "
+                    f"{cur_clear:.1f} m, goodness {cur_g:.1f}); nearest safe site to the nominal target "
+                    f"{best_d:.1f} m from it", True)
     if b_score > cur_score * (1.0 + params.margin) and move > params.min_move_m:
         return RetargetDecision(best, f"better site by {100 * (b_score / max(cur_score, 1e-12) - 1):.0f} % "
                                       f"(current score {cur_score:.2f}); retarget {move:.1f} m to {best_txt}",

@@ -283,3 +283,41 @@ def test_slope_at_the_tip_over_limit_is_never_safe_and_two_thirds_of_it_on_smoot
     assert evaluate(rb, 0.92, 0.1) > 0.55
     with pytest.raises(ValueError, match="hazard_margin_m"):
         HdaParams(hazard_margin_m=-1.0)
+
+
+def test_nominal_preference_lands_nearest_the_science_target_with_room_enough():
+    """Two safe areas: a small one (4 m radius) 6 m from the nominal target, a large one (15 m)
+    30 m away. "room" goes for the large one; "nominal" for the nearest point of the small one
+    that still has the lander's room (min_clearance_m); with the nominal target itself safe it
+    stays there, and it leaves a target that became unsafe for the nearest candidate."""
+    grid = GridSpec.centred((0.0, 0.0), 0.5, (160, 160))
+    safe = _disks(grid, [(6.0, 0.0, 4.0), (-30.0, 0.0, 15.0)])
+    maps = _maps(grid, safe)
+    base = RetargetParams(min_clearance_m=2.0, nominal_target_xy_m=(0.0, 0.0), max_divert_m=40.0)
+    room = select_target(maps, (6.0, 20.0, 0.0), base)          # an unsafe current target
+    assert room.target_m[0] < -15.0 and room.clearance_m >= 10.0     # in the large area, capped room
+    near = select_target(maps, (6.0, 20.0, 0.0), replace(base, preference="nominal"))
+    assert near.changed and near.safe_site_known
+    # the small disk's nearest point with 2 m of room: its centre's distance 6 m, less 4 - 2 = 2 m
+    assert np.hypot(*near.target_m[:2]) == pytest.approx(4.0, abs=0.6)
+    assert near.clearance_m >= 2.0
+    # the nominal target safe: kept
+    safe_here = _disks(grid, [(0.0, 0.0, 5.0), (-30.0, 0.0, 15.0)])
+    kept = select_target(_maps(grid, safe_here), (0.0, 0.0, 0.0), replace(base, preference="nominal"))
+    assert not kept.changed and "still safe" in kept.reason
+    # a safe target 2 m out gives way to one nearer the nominal target by more than closer_by_m
+    moved = select_target(_maps(grid, safe_here), (2.0, 0.0, 0.0), replace(base, preference="nominal",
+                                                                           closer_by_m=1.0))
+    assert moved.changed and np.hypot(*moved.target_m[:2]) < 1.0
+    stay = select_target(_maps(grid, safe_here), (2.0, 0.0, 0.0), replace(base, preference="nominal",
+                                                                          closer_by_m=5.0))
+    assert not stay.changed
+
+
+def test_retarget_preference_is_checked():
+    with pytest.raises(ValueError, match="preference"):
+        RetargetParams(preference="closest")
+    with pytest.raises(ValueError, match="nominal_target_xy_m"):
+        RetargetParams(preference="nominal")
+    with pytest.raises(ValueError, match="closer_by_m"):
+        RetargetParams(preference="nominal", nominal_target_xy_m=(0.0, 0.0), closer_by_m=-1.0)

@@ -31,9 +31,10 @@ its own connection, capturing poses 300 m above the ground for --tp-seconds afte
 start); the two are measured in turn, --tp-rounds times per client count, so that the shared
 machine's load hits both alike: frames per second for each (workers, clients), the ratios to
 1 client on 1 worker and of 2 workers to 1 (target: 4 clients on 2 workers >= 1.6 x 1 worker).
---stall: on a --tp-scene daemon, a thermal client's capture latency (median and max of
-each phase) alone and while another client sends --stall-mib MiB frames (a capture with a
-large unknown bin field, decoded and validated and answered) back to back on the camera socket.
+--stall: on a --tp-scene daemon started with --max-frame-mib raised above --stall-mib, a
+thermal client's capture latency (median, p99 and max of each phase) alone and while another
+client sends --stall-mib MiB frames (a capture with a large unknown bin field, decoded and
+validated and answered) back to back on the camera socket.
 Medians are printed; this is a benchmark, not a test (exit status 1 only when
 an endurance check fails).
 """
@@ -474,7 +475,8 @@ def _stall_sender(args) -> int:
 def stall(args) -> None:
     import multiprocessing as mp
 
-    server = Server(Path(args.tp_scene))
+    # the default request limit (4 MiB) refuses such frames at their header; raised as an operator would
+    server = Server(Path(args.tp_scene), extra_args=("--max-frame-mib", str(args.stall_mib + 1)))
     try:
         host, port = server.addresses["thermal"]
         with SensorClient.connect(host, port, "bench-stall-probe", timeout_s=600.0) as probe:
@@ -528,8 +530,8 @@ def main(argv=None) -> int:
     ap.add_argument("--stall-frames", type=int, default=8)
     args = ap.parse_args(argv)
     if args.stall:
-        if not 1 <= args.stall_mib <= 63 or args.stall_frames < 1:
-            ap.error("--stall-mib must be in [1, 63] (under the 64 MiB frame limit) and --stall-frames >= 1")
+        if not 1 <= args.stall_mib <= 4000 or args.stall_frames < 1:
+            ap.error("--stall-mib must be in [1, 4000] and --stall-frames >= 1")
         stall(args)
         return 0
     if args.throughput_only:

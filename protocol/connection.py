@@ -177,8 +177,11 @@ class Connection:
             self.state = State.CLOSED
             return ConnectionClosed()
         try:
-            # A server bounds the arrays and maps of requests; a client takes any reply.
-            d = decode_payload(payload, MAX_REQUEST_CONTAINER_LEN if self.role is Role.SERVER else None)
+            # A server bounds the arrays and maps of requests and decodes a large one a piece at a
+            # time, its large bins as views (a decode thread must not hold the GIL for long);
+            # a client takes any reply.
+            server = self.role is Role.SERVER
+            d = decode_payload(payload, MAX_REQUEST_CONTAINER_LEN if server else None, lazy=server)
         except ProtocolError:
             self.state = State.BROKEN
             raise

@@ -123,10 +123,10 @@ def check_bin(op: str, name: str, v: Any, dtype: np.dtype | str) -> bytes:
         return array_to_bin(v, dtype)
     if not isinstance(v, (bytes, bytearray, memoryview)):
         raise _bad(op, name, f"must be msgpack bin ({dtype.name} little-endian)", type(v).__name__)
-    b = bytes(v)
-    if len(b) % dtype.itemsize:
-        raise _bad(op, name, f"length must be a multiple of {dtype.itemsize} ({dtype.name})", f"<{len(b)} bytes>")
-    return b
+    n = memoryview(v).nbytes
+    if n % dtype.itemsize:
+        raise _bad(op, name, f"length must be a multiple of {dtype.itemsize} ({dtype.name})", f"<{n} bytes>")
+    return bytes(v)
 
 
 def check_wire_value(op: str, name: str, v: Any, depth: int = 0) -> Any:
@@ -280,6 +280,10 @@ class HeightsRequest(Message):
 
     def __post_init__(self):
         _set(self, "id", check_int(self.op, "id", self.id))
+        if isinstance(self.xy_m, (bytes, bytearray, memoryview)) and memoryview(self.xy_m).nbytes > 8 * HEIGHTS_MAX_POINTS:
+            n = memoryview(self.xy_m).nbytes  # refused before it is copied
+            raise _bad(self.op, "xy_m", f"must hold at most {HEIGHTS_MAX_POINTS} points (split larger queries)",
+                       f"<{n // 8} points>")
         b = check_bin(self.op, "xy_m", self.xy_m, "<f4")
         if len(b) % 8:
             raise _bad(self.op, "xy_m", "must hold float32 N x 2 (length a multiple of 8 bytes)", f"<{len(b)} bytes>")

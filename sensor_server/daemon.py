@@ -40,7 +40,7 @@ from typing import Any, TextIO
 from protocol import errors as E
 from protocol.connection import NEED_DATA, Connection, ConnectionClosed, Role
 from protocol.errors import ProtocolError, RequestError
-from protocol.framing import DEFAULT_MAX_FRAME_BYTES
+from protocol.framing import DEFAULT_MAX_REQUEST_FRAME_BYTES
 from protocol.messages import ErrorReply, Frame, Hello, HelloReply
 
 from .backends import ALL_SENSORS, check_backends
@@ -103,7 +103,7 @@ class Daemon:
 
     def __init__(self, backends: Mapping[str, Any] | None = None, host: str = "127.0.0.1",
                  base_port: int = DEFAULT_BASE_PORT, token: str | None = None,
-                 max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, *, log_stream: TextIO | None = None,
+                 max_frame_bytes: int = DEFAULT_MAX_REQUEST_FRAME_BYTES, *, log_stream: TextIO | None = None,
                  send_timeout_s: float | None = None, limits: ServerLimits | None = None, workers: int = 1,
                  backend_factory: Callable[[], Mapping[str, Any]] | None = None):
         limits = ServerLimits() if limits is None else limits

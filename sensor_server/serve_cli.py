@@ -19,7 +19,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TextIO
 
-from protocol.framing import DEFAULT_MAX_FRAME_BYTES, MAX_FRAME_LIMIT
+from protocol.framing import DEFAULT_MAX_REQUEST_FRAME_BYTES, MAX_FRAME_LIMIT
 from protocol.tokens import read_token_file
 
 from .daemon import DEFAULT_BASE_PORT, Daemon
@@ -89,7 +89,7 @@ class DaemonThread:
 
 
 def start_in_thread(backends: Mapping[str, Any] | None, host: str = "127.0.0.1", base_port: int = 0,
-                    token: str | None = None, max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, **kw: Any) -> DaemonThread:
+                    token: str | None = None, max_frame_bytes: int = DEFAULT_MAX_REQUEST_FRAME_BYTES, **kw: Any) -> DaemonThread:
     """Start a daemon on a background thread (ephemeral ports by default); returns once all sockets listen."""
     return DaemonThread(backends, host=host, base_port=base_port, token=token,
                         max_frame_bytes=max_frame_bytes, **kw).start()
@@ -110,7 +110,7 @@ def load_backends(scene_path: str | os.PathLike, seed: int | None = None) -> dic
 
 def serve(scene_path_or_backends: str | os.PathLike | Mapping[str, Any], host: str = "127.0.0.1",
           base_port: int = DEFAULT_BASE_PORT, token: str | None = None,
-          max_frame_bytes: int = DEFAULT_MAX_FRAME_BYTES, *, ready_stream: TextIO | None = None,
+          max_frame_bytes: int = DEFAULT_MAX_REQUEST_FRAME_BYTES, *, ready_stream: TextIO | None = None,
           log_stream: TextIO | None = None, send_timeout_s: float | None = None,
           seed: int | None = None, limits: ServerLimits | None = None, workers: int = 1) -> None:
     """Run the daemon until SIGTERM/SIGINT. Prints the ready line on stdout once every socket listens.
@@ -155,8 +155,9 @@ def add_serve_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
                         help="camera port; thermal +1, lidar +2, truth +3; 0 = ephemeral ports (default 47010)")
     parser.add_argument("--token-file", default=None,
                         help="file holding the token every client must send in its hello (mode 0600 or stricter)")
-    parser.add_argument("--max-frame-mib", type=float, default=DEFAULT_MAX_FRAME_BYTES / 2**20,
-                        help="largest request frame accepted, MiB (default 64)")
+    parser.add_argument("--max-frame-mib", type=float, default=DEFAULT_MAX_REQUEST_FRAME_BYTES / 2**20,
+                        help="largest request frame accepted, MiB (default 4: the largest request, heights with 2^18 points, "
+                             "is 2 MiB); raise it only for clients that send more (as nginx's client_max_body_size)")
     parser.add_argument("--workers", type=int, default=1,
                         help="worker processes computing replies, each with its own backends (default 1: "
                              "threads in the daemon's process); N serve N requests of one sensor at once")

@@ -11,6 +11,8 @@ import pytest
 
 from gnc_client.client import SensorClient
 from protocol import errors as E
+from protocol.framing import DEFAULT_MAX_REQUEST_FRAME_BYTES
+from protocol.messages import HEIGHTS_MAX_POINTS
 from sensor_server.daemon import start_in_thread
 from test_daemon_fakes import DOWN_WXYZ, LockedIO, Raw, make_backends
 
@@ -62,12 +64,27 @@ def test_garbage_bytes_close_only_that_connection(server, healthy, data):
 
 
 def test_oversize_length_is_refused_without_reading_the_body(server, healthy):
+    # the default request limit is 4 MiB (SPEC.md 8): a 5 MiB frame is refused at its header
+    assert DEFAULT_MAX_REQUEST_FRAME_BYTES == 4 * 1024 * 1024
     r = Raw(server.ports["lidar"])
     r.hello()
-    r.send_bytes(struct.pack(">I", 64 * 1024 * 1024 + 1))
+    r.send_bytes(struct.pack(">I", 5 * 1024 * 1024))
     reply = r.read()
-    assert reply["code"] == E.FRAME_TOO_LARGE and str(64 * 1024 * 1024) in reply["message"]
+    assert reply["code"] == E.FRAME_TOO_LARGE and "over the limit of 4194304 bytes" in reply["message"], reply
     assert r.closed_by_peer()
+
+
+def test_the_largest_heights_request_fits_the_default_frame_limit(server, healthy):
+    """2^18 points (2 MiB of xy_m) are answered; one point more is bad_field, not frame_too_large."""
+    r = Raw(server.ports["truth"])
+    r.hello()
+    xy = np.zeros((HEIGHTS_MAX_POINTS, 2), np.float32)
+    r.send_obj({"op": "heights", "id": 1, "xy_m": xy.tobytes()})
+    reply = r.read()
+    assert reply["op"] == "heights" and len(reply["z_m"]) == 4 * HEIGHTS_MAX_POINTS, reply.get("code")
+    r.send_obj({"op": "heights", "id": 2, "xy_m": bytes(8 * (HEIGHTS_MAX_POINTS + 1))})
+    reply = r.read()
+    assert reply["code"] == E.BAD_FIELD and "at most 262144 points" in reply["message"], reply
 
 
 def test_before_hello_a_frame_over_64_kib_is_refused(server, healthy):

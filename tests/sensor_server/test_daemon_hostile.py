@@ -41,15 +41,20 @@ LIMITS = dict(hello_timeout_s=1.0, frame_timeout_s=1.5, idle_timeout_s=3.0, send
 MAX_FRAME = 12 * MIB
 STDERR_PER_ATTACK = 256 * 1024  # bytes of log one attack may add (the log is rate-limited per event)
 
-CHILD = f"""
+CHILD = """
 import sys
-sys.path.insert(0, {str(HERE)!r})
+sys.path.insert(0, {here!r})
 from test_daemon_fakes import make_backends
 from sensor_server.daemon import serve
 from sensor_server.limits import ServerLimits
-serve(make_backends(seed=4, camera_size=(256, 256)), base_port=0, token={TOKEN!r}, max_frame_bytes={MAX_FRAME},
-      limits=ServerLimits(**{LIMITS!r}))
+serve(make_backends(seed=4, camera_size=(256, 256)), base_port=0, token={token!r}, max_frame_bytes={max_frame},
+      limits=ServerLimits(**{limits!r}))
 """
+#: The big-frame server: an operator raised the request limit to 64 MiB (SPEC.md 8), with a
+#: request budget for two such frames at once.
+BIG_MAX_FRAME = 64 * MIB
+BIG_LIMITS = {**LIMITS, "request_budget_bytes": 2 * BIG_MAX_FRAME + 8 * MIB}
+BIG_FRAME = 60 * MIB
 
 
 PROBER = f"""
@@ -62,18 +67,24 @@ connect = lambda: SensorClient.connect("127.0.0.1", int(sys.argv[1]), "good", to
 c = connect()
 i = 0
 for line in sys.stdin:
+    raw = line.startswith("raw ")  # "raw N": every (start, duration) of N round trips
+    line = line.split()[-1]
     try:
         c.capture(1, 0.5, [3.0, 4.0, 30.0], DOWN_WXYZ)
     except Exception:  # closed by the idle timeout between two measurements: a new connection
         c.close()
         c = connect()
-    ts = []
+    ts, starts = [], []
     for _ in range(int(line)):
         i += 1
         t = time.perf_counter()
         c.capture(10_000 + i, 0.5, [3.0, 4.0, 30.0], DOWN_WXYZ)
         ts.append(time.perf_counter() - t)
-    print(float(np.median(ts)), float(np.percentile(ts, 99)), float(np.max(ts)), flush=True)
+        starts.append(t)
+    if raw:
+        print(" ".join(f"{{a!r}},{{b!r}}" for a, b in zip(starts, ts)), flush=True)
+    else:
+        print(float(np.median(ts)), float(np.percentile(ts, 99)), float(np.max(ts)), flush=True)
 """
 
 
@@ -91,6 +102,12 @@ class Prober:
         med, p99, top = (float(x) for x in self.proc.stdout.readline().split())
         return med, p99, top
 
+    def samples(self, n: int) -> list[tuple[float, float]]:
+        """(start, duration) of n capture round trips, s (time.perf_counter: the same clock in every process)."""
+        self.proc.stdin.write(f"raw {n}\n")
+        self.proc.stdin.flush()
+        return [tuple(float(x) for x in pair.split(",")) for pair in self.proc.stdout.readline().split()]
+
     def median_s(self, n: int) -> float:
         return self.stats_s(n)[0]
 
@@ -100,8 +117,10 @@ class Prober:
 
 
 class Served:
-    def __init__(self):
-        self.proc = subprocess.Popen([sys.executable, "-c", CHILD], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    def __init__(self, max_frame: int = MAX_FRAME, limits: dict = LIMITS):
+        child = CHILD.format(here=str(HERE), token=TOKEN, max_frame=max_frame, limits=limits)
+        self.budgets = limits["request_budget_bytes"] + limits["reply_budget_bytes"]
+        self.proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      cwd=ROOT)
         self.addrs = parse_ready_line(self.proc.stdout.readline().decode())
         self.ports = {s: p for s, (_, p) in self.addrs.items()}
@@ -131,7 +150,15 @@ class Served:
 
 @pytest.fixture(scope="module")
 def srv():
-    s = Served()
+    yield from _served(Served())
+
+
+@pytest.fixture(scope="module")
+def big_srv():
+    yield from _served(Served(BIG_MAX_FRAME, BIG_LIMITS))
+
+
+def _served(s: Served):
     try:
         # warm up (first allocations, every code path once) before the baseline memory
         with SensorClient.connect("127.0.0.1", s.ports["camera"], "warm", token=TOKEN) as c:
@@ -191,7 +218,7 @@ def run_attack(srv: Served, attack, samples: int = 200, settle_s: float = 0.0, c
     rss_after = srv.rss_bytes()
     during = min(rounds)
     base = before if during <= 2.0 * before + 0.001 else max(before, srv.prober.median_s(samples))
-    limit = 1.5 * srv.rss_base + REQUEST_BUDGET + REPLY_BUDGET
+    limit = 1.5 * srv.rss_base + srv.budgets
     assert max(rss_during, rss_after) < limit, (rss_during, rss_after, srv.rss_base)
     # 2x the baseline median; 1 ms of slack for the scheduler of a shared 2-core machine
     assert during <= 2.0 * base + 0.001 or not check_median, (rounds, before, base)
@@ -443,24 +470,34 @@ def test_huge_decodes_are_off_the_io_loop_and_bounded(srv):
     assert outcome.count("heights") >= 3 and outcome.count("heights") + outcome.count(E.BUSY) == 6, outcome
 
 
-def test_a_large_frame_does_not_stall_another_socket(srv):
-    """Decoding and validating a 7 MiB frame happens off the IO loop: the well-behaved client's
-    slowest replies stay within ~50 ms while two clients keep sending such frames (both fit the
-    16 MiB request budget), each a tenth of a second after its last reply."""
+def large_frame_attack(s: Served, frame_bytes: int, min_frames: int) -> dict:
+    """Two clients keep sending capture frames of frame_bytes (a large unknown bin field) on the
+    camera socket, each a tenth of a second after its last reply, while the well-behaved client
+    keeps capturing on the thermal socket. Returns, in s: the baseline's median and 99th
+    percentile (1000 round trips just before), the 99th percentile during the attack, and for
+    each large frame (from its first byte sent to its reply) the slowest of the well-behaved
+    client's round trips that overlapped it; `frame_delay` is the median of those over the frames
+    (each frame's own stall, unlike a percentile, which depends on how many frames fell into
+    the window)."""
+    spans: list[tuple[float, float]] = []  # (first byte sent, reply read) of each large frame
     sent = []
 
     def attack(s):
         def big(stop):
             sk = authed(s.ports["camera"])
+            junk = bytes(frame_bytes - 200)
             data = frame({"op": "capture", "id": 1, "t_s": 0.0, "position_m": [0.0, 0.0, 30.0],
-                          "attitude_wxyz": list(DOWN_WXYZ), "junk": bytes(7 * MIB)})
+                          "attitude_wxyz": list(DOWN_WXYZ), "junk": junk})
+            del junk
             i = 0
             while not stop.is_set():
+                t0 = time.perf_counter()
                 sk.sendall(data)
                 reply = read_error(sk, 10.0)
                 if reply is None or reply["op"] != "frame":
                     sent.append(reply)
                     break
+                spans.append((t0, time.perf_counter()))
                 i += 1
                 stop.wait(0.1)  # spaced: what is measured is the delay one frame causes, not a flood's load
             sent.append(i)
@@ -477,24 +514,55 @@ def test_a_large_frame_does_not_stall_another_socket(srv):
 
         return finish
 
-    stats = {}
+    samples: list[tuple[float, float]] = []
+    base: list[float] = []
 
-    def attack_and_tail(s):
-        stats["base"] = s.prober.stats_s(1000)
+    def attack_and_sample(s):
+        base.extend(d for _, d in s.prober.samples(1000))
         finish = attack(s)
-        stats["during"] = min((s.prober.stats_s(1000) for _ in range(2)), key=lambda t: t[1])
+        n0, end = len(spans), time.monotonic() + 30.0
+        while len(spans) - n0 < min_frames and time.monotonic() < end:
+            samples.extend(s.prober.samples(500))
         return finish
 
     # Large frames must be read and decoded, which takes the cores' time; what is checked here
     # is that no reply waits behind one (the median is checked by the heights attack).
-    run_attack(srv, attack_and_tail, check_median=False)
-    (_, p99_base, _), (med, p99, top) = stats["base"], stats["during"]
-    print({"median_ms": 1e3 * med, "p99_ms": 1e3 * p99, "p99_base_ms": 1e3 * p99_base, "max_ms": 1e3 * top,
-           "big_frames": sum(sent)})
-    assert all(isinstance(n, int) for n in sent) and sum(sent) >= 8, sent
-    # the slowest 1 % of replies are delayed by less than 50 ms (the baseline's own 99th
-    # percentile, measured just before, carries the machine's other load)
-    assert p99 < p99_base + 0.050, stats
+    run_attack(s, attack_and_sample, check_median=False)
+    assert all(isinstance(n, int) for n in sent) and sum(sent) >= min_frames, sent
+    t_lo, t_hi = samples[0][0], samples[-1][0] + samples[-1][1]
+    worst = [max((d for t, d in samples if t < b and t + d > a), default=0.0)
+             for a, b in spans if a >= t_lo and b <= t_hi]
+    assert len(worst) >= min_frames // 2, (len(worst), len(spans))
+    out = {"base_median": float(np.median(base)), "base_p99": float(np.percentile(base, 99)),
+           "p99": float(np.percentile([d for _, d in samples], 99)), "frame_delay": float(np.median(worst)),
+           "frames": len(worst)}
+    print({"frame_mib": frame_bytes / MIB, **{k: round(1e3 * v, 2) if isinstance(v, float) else v
+                                             for k, v in out.items()}, "worst_ms": sorted(round(1e3 * w, 1) for w in worst)})
+    return out
+
+
+def test_a_large_frame_does_not_stall_another_socket(srv):
+    """7 MiB frames (two fit the 16 MiB request budget): the well-behaved client's slowest 1 %
+    of replies are delayed by less than 50 ms (the baseline's own 99th percentile, measured just
+    before, carries the machine's other load)."""
+    st = large_frame_attack(srv, 7 * MIB, min_frames=8)
+    assert st["p99"] < st["base_p99"] + 0.050, st
+    assert st["frame_delay"] < st["base_p99"] + FRAME_DELAY_SLACK_S, st
+
+
+def test_a_very_large_frame_does_not_stall_another_socket(big_srv):
+    """60 MiB frames on a server whose request limit was raised to 64 MiB: receiving one into
+    its buffer and decoding it never holds the interpreter for long (SPEC.md 8.2), so the
+    typical frame delays the other socket's replies by less than FRAME_DELAY_SLACK_S beyond
+    its baseline's 99th percentile, and the slowest 1 % by less than 50 ms."""
+    st = large_frame_attack(big_srv, BIG_FRAME, min_frames=8)
+    assert st["p99"] < st["base_p99"] + 0.050, st
+    assert st["frame_delay"] < st["base_p99"] + FRAME_DELAY_SLACK_S, st
+
+
+#: A 60 MiB frame copied or zeroed in one step under the GIL (a bytearray of its size, msgpack
+#: building the bin) held the other sockets for 20 ms or more per step, 70-100 ms per frame in all.
+FRAME_DELAY_SLACK_S = 0.030
 
 
 def test_pre_auth_spam_is_closed_after_one_error(srv):

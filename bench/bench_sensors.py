@@ -25,7 +25,8 @@ bit-identical bytes; every reply's id, sensor and array sizes are checked. The
 server's RSS is sampled through the run and must stay within 5 % of its value
 at the end of the warm-up (the first 10 % of the frames).
 --throughput: the throughput of --tp-clients (default 1, 4 and 16) clients on one daemon
-with --workers 1 and on one with --workers 2, both running (on --tp-scene, default
+with --workers 1 and on one with --workers 2 (or the daemons --tp-configs names, e.g.
+"1 2 2:lp=2 1:lp=1": workers and LP_NUM_THREADS), all running (on --tp-scene, default
 scenes/test_small.toml, camera --tp-camera-px square; each client is its own process with
 its own connection, capturing poses 300 m above the ground for --tp-seconds after a common
 start); the two are measured in turn, --tp-rounds times per client count, so that the shared
@@ -101,11 +102,13 @@ def sized_scene_text(path: Path, camera_px: int, thermal_px: tuple[int, int] | N
 class Server:
     """The real daemon as a subprocess on ephemeral loopback ports."""
 
-    def __init__(self, scene_path: Path, timeout_s: float = 1800.0, extra_args: tuple[str, ...] = ()):
+    def __init__(self, scene_path: Path, timeout_s: float = 1800.0, extra_args: tuple[str, ...] = (),
+                 env: dict[str, str] | None = None):
         t0 = time.perf_counter()
         self.proc = subprocess.Popen([sys.executable, "-m", "sensor_server.daemon", str(scene_path), "--base-port", "0",
                                       *extra_args],
-                                     cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                                     cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                                     env=None if env is None else {**os.environ, **env})
         self._ready = threading.Event()
         self.line = ""
         threading.Thread(target=self._read, daemon=True).start()
@@ -371,8 +374,8 @@ def _tp_client(args) -> int:
     return n
 
 
-def _tree_cpu_s(pid: int) -> float:
-    """CPU seconds (user + system) of a process and its children (the pool's workers)."""
+def _tree_cpu_s(pid: int, children: bool = True) -> float:
+    """CPU seconds (user + system) of a process and (children) its children (the pool's workers)."""
     tick = os.sysconf("SC_CLK_TCK")
     total, todo = 0.0, [pid]
     while todo:
@@ -380,6 +383,8 @@ def _tree_cpu_s(pid: int) -> float:
         try:
             fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
             total += (int(fields[11]) + int(fields[12])) / tick
+            if not children:
+                break
             for task in Path(f"/proc/{p}/task").iterdir():
                 todo += [int(c) for c in (task / "children").read_text().split()]
         except (OSError, IndexError, ValueError):
@@ -387,10 +392,25 @@ def _tree_cpu_s(pid: int) -> float:
     return total
 
 
+def parse_tp_config(text: str) -> tuple[str, int, dict[str, str]]:
+    """"W" or "W:lp=N" -> (label, workers, environment): N llvmpipe threads in each rendering process."""
+    m = re.fullmatch(r"(\d+)(?::lp=(\d+))?", text.strip())
+    if not m or not 1 <= int(m.group(1)) <= 64:
+        raise ValueError(f"--tp-configs: {text!r} is not WORKERS or WORKERS:lp=THREADS (e.g. 2 or 2:lp=1)")
+    env = {} if m.group(2) is None else {"LP_NUM_THREADS": m.group(2)}
+    label = f"{m.group(1)}w" + (f" lp={m.group(2)}" if m.group(2) is not None else "")
+    return label, int(m.group(1)), env
+
+
 def throughput(args) -> dict:
-    """Both daemons (1 and 2 workers) run side by side; for each client count the two are measured
-    in turn, --tp-rounds times, so that a change in the shared machine's load hits both alike;
-    the medians of the rounds are printed, and the ratio 2w / 1w is the median of the rounds' ratios."""
+    """One daemon per --tp-configs entry (default: 1 and 2 workers, each with the daemon's own
+    LP_NUM_THREADS choice), all running; for each client count the configurations are measured
+    in turn, --tp-rounds times, the order rotating, so that a change in the shared machine's load
+    hits all alike; the medians of the rounds are printed, and each ratio to the first
+    configuration is the median of the rounds' ratios. `cores` is the server processes' CPU time
+    over the window's length: how much of the machine a configuration keeps busy (1 worker
+    already keeps more than one core busy when llvmpipe rasterises on several threads, which
+    bounds what a second worker can add)."""
     import multiprocessing as mp
 
     text = sized_scene_text(Path(args.tp_scene), args.tp_camera_px, None, 64)
@@ -398,56 +418,69 @@ def throughput(args) -> dict:
     scene_path = tmp / "tp_scene.toml"
     scene_path.write_text(text, encoding="utf-8")
     sensor = args.tp_sensor
+    configs = [parse_tp_config(c) for c in args.tp_configs]
+    labels = [c[0] for c in configs]
     ctx = mp.get_context("spawn")
     print(f"\nthroughput: {sensor} on {args.tp_scene} (camera {args.tp_camera_px}^2), {args.tp_seconds:g} s per "
-          f"window, clients {args.tp_clients}, {args.tp_rounds} rounds alternating 1 and 2 workers; one process "
-          "per client")
-    servers = {w: Server(scene_path, extra_args=("--workers", str(w))) for w in (1, 2)}
-    rates: dict[tuple[int, int], list[float]] = {}
-    cpu: dict[tuple[int, int], float] = {}     # server CPU seconds (daemon and workers) over the windows
-    frames: dict[tuple[int, int], int] = {}
+          f"window, clients {args.tp_clients}, {args.tp_rounds} rounds over {labels} in turn; one process per client; "
+          f"LP_NUM_THREADS in this environment: {os.environ.get('LP_NUM_THREADS', 'unset')}")
+    servers = {label: Server(scene_path, extra_args=("--workers", str(w)), env=env) for label, w, env in configs}
+    rates: dict[tuple[str, int], list[float]] = {}
+    cpu: dict[tuple[str, int], float] = {}     # server CPU seconds (daemon and workers) over the windows
+    main_cpu: dict[tuple[str, int], float] = {}  # the daemon's own process (with workers: IO, pipes, encoding)
+    frames: dict[tuple[str, int], int] = {}
     loads: list[float] = []
     try:
-        for w, server in servers.items():
-            print(f"  workers {w}: server ready in {server.start_s:.1f} s, RSS {server.rss_mib()[0]:.0f} MiB (main process)")
+        for label, server in servers.items():
+            print(f"  {label}: server ready in {server.start_s:.1f} s, RSS {server.rss_mib()[0]:.0f} MiB (main process)")
         with ctx.Pool(max(args.tp_clients)) as pool:
-            for w, server in servers.items():  # warm-up: every worker's GL context, shaders, first allocations
+            for (label, w, _), server in zip(configs, servers.values()):  # warm-up: GL contexts, shaders, allocations
                 host, port = server.addresses[sensor]
                 now = time.time()
                 pool.map(_tp_client, [(host, port, sensor, 900 + k, now, now + 2.0, args.tp_camera_px)
                                       for k in range(2 * w)])
             for clients in args.tp_clients:
                 for r in range(args.tp_rounds):
-                    for w in ((1, 2) if r % 2 == 0 else (2, 1)):
-                        host, port = servers[w].addresses[sensor]
+                    for label in labels[r % len(labels):] + labels[:r % len(labels)]:
+                        host, port = servers[label].addresses[sensor]
                         loads.append(os.getloadavg()[0])
                         t_start = time.time() + 1.0  # every client connected before the clock starts
                         t_end = t_start + args.tp_seconds
-                        cpu0 = _tree_cpu_s(servers[w].proc.pid)
+                        pid = servers[label].proc.pid
+                        cpu0, main0 = _tree_cpu_s(pid), _tree_cpu_s(pid, children=False)
                         counts = pool.map(_tp_client, [(host, port, sensor, k, t_start, t_end, args.tp_camera_px)
                                                        for k in range(clients)])
-                        cpu[(w, clients)] = cpu.get((w, clients), 0.0) + _tree_cpu_s(servers[w].proc.pid) - cpu0
-                        frames[(w, clients)] = frames.get((w, clients), 0) + sum(counts)
-                        rates.setdefault((w, clients), []).append(sum(counts) / args.tp_seconds)
-                print(f"    {clients:3d} clients: 1 worker " + " ".join(f"{x:6.2f}" for x in rates[(1, clients)])
-                      + " fps; 2 workers " + " ".join(f"{x:6.2f}" for x in rates[(2, clients)]) + " fps")
+                        cpu[(label, clients)] = cpu.get((label, clients), 0.0) + _tree_cpu_s(pid) - cpu0
+                        main_cpu[(label, clients)] = (main_cpu.get((label, clients), 0.0)
+                                                      + _tree_cpu_s(pid, children=False) - main0)
+                        frames[(label, clients)] = frames.get((label, clients), 0) + sum(counts)
+                        rates.setdefault((label, clients), []).append(sum(counts) / args.tp_seconds)
+                print(f"    {clients:3d} clients: " + "; ".join(
+                    f"{label} " + " ".join(f"{x:6.2f}" for x in rates[(label, clients)]) for label in labels) + " fps")
     finally:
         for server in servers.values():
             server.stop()
     m = {k: statistics.median(v) for k, v in rates.items()}
-    ratio = {c: statistics.median([b / a for a, b in zip(rates[(1, c)], rates[(2, c)])]) for c in args.tp_clients}
-    base = m[(1, args.tp_clients[0])]
-    print(f"\n{'clients':>7s} {'1 worker fps':>13s} {'2 workers fps':>14s} {'2w / 1w':>8s} "
-          f"{'1w / base':>10s} {'2w / base':>10s} {'CPU ms/frame 1w':>16s} {'2w':>6s}   (medians of the rounds; "
-          f"base: {args.tp_clients[0]} client, 1 worker; CPU: the server's processes)")
+    first = labels[0]
+    ratio = {(label, c): statistics.median([b / a for a, b in zip(rates[(first, c)], rates[(label, c)])])
+             for label in labels for c in args.tp_clients}
+    base = m[(first, args.tp_clients[0])]
+    window_s = args.tp_rounds * args.tp_seconds
+    print(f"\n(medians of the rounds; ratio: to {first} in the same rounds; base: {args.tp_clients[0]} client on {first}; "
+          f"CPU: the server's processes, ms a frame and cores kept busy; daemon: its main process alone)")
+    print(f"{'clients':>7s} {'config':>10s} {'fps':>8s} {'/ ' + first:>8s} {'/ base':>7s} {'CPU ms/frame':>13s} {'cores':>6s}"
+          f" {'daemon ms/frame':>16s}")
     for c in args.tp_clients:
-        cpf = [1e3 * cpu[(w, c)] / max(1, frames[(w, c)]) for w in (1, 2)]
-        print(f"{c:7d} {m[(1, c)]:13.2f} {m[(2, c)]:14.2f} {ratio[c]:8.2f} {m[(1, c)] / base:10.2f} "
-              f"{m[(2, c)] / base:10.2f} {cpf[0]:16.1f} {cpf[1]:6.1f}")
+        for label in labels:
+            k = (label, c)
+            print(f"{c:7d} {label:>10s} {m[k]:8.2f} {ratio[k]:8.2f} {m[k] / base:7.2f} "
+                  f"{1e3 * cpu[k] / max(1, frames[k]):13.1f} {cpu[k] / window_s:6.2f}"
+                  f" {1e3 * main_cpu[k] / max(1, frames[k]):16.1f}")
     print(f"load average (1 min) during the windows: {min(loads):.1f}..{max(loads):.1f} on {os.cpu_count()} CPUs")
-    if 4 in args.tp_clients:
-        print(f"target: 4 clients on 2 workers >= 1.6 x the throughput of 1 worker: {ratio[4]:.2f} "
-              f"({'met' if ratio[4] >= 1.6 else 'NOT met'})")
+    if 4 in args.tp_clients and len(labels) > 1:
+        r4 = ratio[(labels[1], 4)]
+        print(f"target: 4 clients on {labels[1]} >= 1.6 x the throughput of {first}: {r4:.2f} "
+              f"({'met' if r4 >= 1.6 else 'NOT met'})")
     return m
 
 
@@ -525,6 +558,9 @@ def main(argv=None) -> int:
     ap.add_argument("--tp-seconds", type=float, default=4.0)
     ap.add_argument("--tp-rounds", type=int, default=3)
     ap.add_argument("--tp-clients", type=int, nargs="+", default=[1, 4, 16])
+    ap.add_argument("--tp-configs", nargs="+", default=["1", "2"],
+                    help="daemons to compare, WORKERS or WORKERS:lp=THREADS (LP_NUM_THREADS set for it); "
+                         "ratios are to the first (default: 1 2)")
     ap.add_argument("--stall", action="store_true", help="only measure how large frames delay another socket")
     ap.add_argument("--stall-mib", type=int, default=60)
     ap.add_argument("--stall-frames", type=int, default=8)
@@ -534,9 +570,16 @@ def main(argv=None) -> int:
             ap.error("--stall-mib must be in [1, 4000] and --stall-frames >= 1")
         stall(args)
         return 0
-    if args.throughput_only:
+    if args.throughput_only or args.throughput:
         if args.tp_seconds <= 0 or min(args.tp_clients) < 1 or args.tp_camera_px < 8 or args.tp_rounds < 1:
             ap.error("--tp-seconds must be > 0, --tp-clients and --tp-rounds >= 1 and --tp-camera-px >= 8")
+        try:
+            labels = [parse_tp_config(c)[0] for c in args.tp_configs]
+        except ValueError as exc:
+            ap.error(str(exc))
+        if len(set(labels)) != len(labels):
+            ap.error(f"--tp-configs: each configuration once, got {args.tp_configs}")
+    if args.throughput_only:
         throughput(args)
         return 0
     if args.frames < 1 or args.clients < 1 or args.endurance_frames < args.clients:

@@ -7,6 +7,7 @@ import msgpack
 import pytest
 
 from protocol import DECODE_ERROR, FRAME_TOO_LARGE, U64, FrameDecoder, ProtocolError, decode_payload, encode_frame
+from protocol.framing import LAZY_DECODE_BYTES, VIEW_BIN_BYTES
 
 
 def frame(payload: bytes) -> bytes:
@@ -123,3 +124,70 @@ def test_a_large_frame_is_cut_the_same_in_any_chunking(step):
         if 0 < d.buffered < 4 + len(big) and d.announced() == len(big):
             assert "payload bytes" in d.describe_partial()
     assert got == [big, small, big] and d.buffered == 0 and d.frames == 3
+
+
+# ---------------------------------------------------------------- the lazy path of large payloads
+def _big_map(n_entries: int, entries: bytes, pad: int = LAZY_DECODE_BYTES) -> bytes:
+    """A map of n_entries + 1 whose first entry is a pad bin that makes the payload large."""
+    return (b"\xde" + struct.pack(">H", n_entries + 1) + b"\xa3pad\xc6" + struct.pack(">I", pad) + bytes(pad)
+            + entries)
+
+
+def _entry(key: str, value) -> bytes:
+    return msgpack.packb(key) + msgpack.packb(value, use_bin_type=True)
+
+
+def _plain(d: dict) -> dict:
+    return {k: bytes(v) if isinstance(v, memoryview) else v for k, v in d.items()}
+
+
+_VALID = [
+    _big_map(3, _entry("op", "capture") + _entry("id", 7) + _entry("position_m", [1.0, 2, -3.5])),
+    _big_map(4, _entry("m", {"b": [1, None, True, {"z": 2.5}], "a": b"x"}) + _entry("s", "é" * 40000)
+             + _entry("small", b"abc") + _entry("long", bytes(range(256)) * 1024)),
+    _big_map(2, _entry("ext", msgpack.ExtType(3, b"ab")) + _entry("nested", [[0] * 1000] * 300)),
+    _big_map(1, _entry("f32", 0.5), pad=3 * LAZY_DECODE_BYTES),
+]
+_INVALID = [
+    _big_map(1, _entry("op", "x")) + b"\x01",               # bytes after the map
+    _big_map(2, _entry("op", "x")),                          # announces more pairs than it holds
+    _big_map(1, b"\x01\xa1x"),                               # int key
+    _big_map(1, b"\xc4\x02op\xa1x"),                         # bin key
+    _big_map(1, _entry("pad", 1)),                           # repeated key
+    _big_map(1, b"\xa1s\xa2\xff\xfe"),                       # invalid UTF-8 in a short str
+    _big_map(1, b"\xa1s\xdb" + struct.pack(">I", 70000) + b"a" * 69999 + b"\xff"),  # ... in a long one
+    _big_map(1, b"\xa1v\xc1"),                               # never-used byte
+    _big_map(1, b"\xa1v" + b"\x91" * 5000 + b"\x00"),        # nesting beyond the decoder's stack
+    _big_map(1, _entry("a", [0] * 70000)),                   # array over the container limit
+    _big_map(0, b"")[:-10],                                  # truncated bin
+    b"\xc6" + struct.pack(">I", LAZY_DECODE_BYTES) + bytes(LAZY_DECODE_BYTES),  # a bin, not a map
+]
+
+
+@pytest.mark.parametrize("payload", _VALID)
+def test_the_lazy_path_decodes_what_the_one_call_path_does(payload):
+    want = decode_payload(payload, 65536)
+    got = decode_payload(payload, 65536, lazy=True)
+    assert _plain(got) == want and list(got) == list(want)
+    # large bins are views of the payload (no copy), small ones bytes
+    assert isinstance(got["pad"], memoryview) and got["pad"].obj is payload and got["pad"].readonly
+    assert all(not isinstance(v, memoryview) or v.nbytes >= VIEW_BIN_BYTES for v in got.values())
+
+
+@pytest.mark.parametrize("payload", _INVALID)
+def test_the_lazy_path_refuses_what_the_one_call_path_refuses(payload):
+    for lazy in (False, True):
+        with pytest.raises(ProtocolError) as e:
+            decode_payload(payload, 65536, lazy=lazy)
+        assert e.value.code == DECODE_ERROR, (lazy, e.value.message)
+
+
+def test_a_large_frame_is_received_into_one_buffer_and_decoded_from_it():
+    payload = _VALID[1]
+    dec = FrameDecoder()
+    data = frame(payload)
+    for i in range(0, len(data), 100_000):
+        dec.feed(data[i:i + 100_000])
+    got = dec.next_payload()
+    assert isinstance(got, memoryview) and got == payload
+    assert _plain(decode_payload(got, 65536, lazy=True)) == decode_payload(payload, 65536)

@@ -34,7 +34,7 @@ from protocol.messages import HelloReply, Message
 
 from .service import BackendOutputError, Service
 
-__all__ = ["WorkerPool", "WorkerError", "lanes_of"]
+__all__ = ["WorkerPool", "WorkerError", "lanes_of", "llvmpipe_threads"]
 
 
 class WorkerError(Exception):
@@ -52,6 +52,20 @@ def lanes_of(backends: dict[str, Any]) -> list[str]:
     if cam is not None and callable(getattr(cam, "prior_map", None)):
         lanes.append("prior_map")
     return lanes
+
+
+def llvmpipe_threads(workers: int, cores: int | None = None) -> int:
+    """LP_NUM_THREADS for each of `workers` rendering processes on `cores` cores (default: those
+    this process may run on): its share of the cores, or 0 (the rendering thread rasterises
+    itself) when the share is one core or less, since a single helper thread only adds a
+    hand-over per draw while the renderer waits for it. The pixels do not depend on it."""
+    if cores is None:
+        try:
+            cores = len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            cores = os.cpu_count() or 1
+    share = max(1, int(cores)) // max(1, int(workers))
+    return share if share >= 2 else 0
 
 
 # ---------------------------------------------------------------- worker process side
@@ -86,7 +100,7 @@ def _worker_main(factory: Callable[[], dict[str, Any]], pipes: dict[str, Any], c
     sys.stdout = sys.stderr
     # The software rasteriser (Mesa llvmpipe) starts a thread per core in every GL context; with
     # N workers each gets its share of the cores instead, unless the environment sets it.
-    os.environ.setdefault("LP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // workers)))
+    os.environ.setdefault("LP_NUM_THREADS", str(llvmpipe_threads(workers)))
     try:
         backends = factory()
         services = {s: Service(s, b) for s, b in backends.items()}

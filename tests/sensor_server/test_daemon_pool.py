@@ -12,6 +12,7 @@ import pytest
 from gnc_client.client import RemoteError, SensorClient, TruthClient
 from protocol import errors as E
 from sensor_server.daemon import start_in_thread
+from sensor_server.pool import llvmpipe_threads
 from test_daemon_fakes import DOWN_WXYZ, make_backends
 
 
@@ -135,6 +136,45 @@ def test_a_worker_that_dies_is_reported_and_the_other_keeps_serving():
             assert _capture_all(d.ports["thermal"], [i])[0].image.shape == (16, 20)
 
 
+@pytest.mark.parametrize("workers, cores, threads", [(2, 2, 0), (3, 2, 0), (2, 3, 0), (2, 4, 2), (3, 8, 2),
+                                                     (2, 16, 8), (16, 16, 0)])
+def test_each_worker_gets_its_share_of_the_cores_for_llvmpipe(workers, cores, threads):
+    assert llvmpipe_threads(workers, cores) == threads
+
+
+class EnvCamera:
+    """The fake camera, its hello model saying the LP_NUM_THREADS its process sees."""
+
+    sensor = "camera"
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def model(self):
+        return {**self.inner.model(), "lp_num_threads": os.environ.get("LP_NUM_THREADS")}
+
+    def capture(self, *args, **kw):
+        return self.inner.capture(*args, **kw)
+
+
+def env_backends() -> dict:
+    b = make_backends(seed=5)
+    b["camera"] = EnvCamera(b["camera"])
+    return b
+
+
+@pytest.mark.parametrize("given", [None, "3"])
+def test_workers_set_llvmpipe_threads_unless_the_environment_does(monkeypatch, given):
+    if given is None:
+        monkeypatch.delenv("LP_NUM_THREADS", raising=False)
+    else:
+        monkeypatch.setenv("LP_NUM_THREADS", given)
+    with start_in_thread(None, backend_factory=env_backends, workers=2) as d:
+        with SensorClient.connect("127.0.0.1", d.ports["camera"], "env") as c:
+            seen = c.model["lp_num_threads"]
+    assert seen == (str(llvmpipe_threads(2)) if given is None else given)
+
+
 def test_serve_with_two_workers_on_a_real_scene():
     """`python -m sensor_server.daemon SCENE --workers 2`: each worker builds the scene's backends
     (terrain, GL renderers, Lidar); the same request gives the same bytes from either worker."""
@@ -168,6 +208,17 @@ def test_serve_with_two_workers_on_a_real_scene():
             assert c.prior_map(1, [0.0, 0.0], 128.0, 4.0, 45.0, 30.0).dem_m.shape == (32, 32)
         proc.terminate()
         assert proc.wait(30) == 0
+        # one worker (threads in the daemon, llvmpipe on every core) renders the same bytes
+        one = subprocess.Popen([sys.executable, "-m", "sensor_server.daemon", "scenes/test_small.toml",
+                                "--base-port", "0"], cwd=root, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                               text=True, env={k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"})
+        try:
+            host, port = parse_ready_line(one.stdout.readline())["camera"]
+            with SensorClient.connect(host, port, "one-worker", timeout_s=120.0) as c:
+                assert c.capture(5, *pose).image.tobytes() == out[0][0]
+        finally:
+            one.terminate()
+            one.wait(30)
     finally:
         if proc.poll() is None:
             proc.kill()

@@ -32,6 +32,7 @@ import numpy as np
 
 from . import models as M
 from .geometry import matrix_to_quat, quat_to_matrix, skew, so3_exp, so3_log, so3_right_jacobian
+from .keys import PseudoLandmark, is_pseudo_landmark
 
 ROBOT_DIM = M.ROBOT_DIM
 GravityFn = Callable[[np.ndarray], np.ndarray]
@@ -86,7 +87,7 @@ class NavState:
     accel_bias_m_per_s2: np.ndarray
     gyro_bias_rad_per_s: np.ndarray
     landmarks_m: np.ndarray          # (N, 3)
-    landmark_ids: np.ndarray         # (N,) int64
+    landmark_ids: np.ndarray         # (N,) int64: sensor track ids, or keys.PseudoLandmark values
     landmark_last_seen_s: np.ndarray  # (N,)
     landmark_hits: np.ndarray        # (N,) number of accepted observations
     covariance: np.ndarray           # (15 + 3N, 15 + 3N)
@@ -109,6 +110,19 @@ class NavState:
         pos = np.clip(np.searchsorted(sorted_ids, ids), 0, len(sorted_ids) - 1)
         found = sorted_ids[pos] == ids
         return np.where(found, order[pos], -1)
+
+    def slot_of(self, key: int | PseudoLandmark) -> int:
+        """The map slot of one id or :class:`~gnc_client.flight.navigation.keys.PseudoLandmark`, -1 if absent."""
+        return int(self.landmark_index([key])[0])
+
+    def has(self, key: int | PseudoLandmark) -> bool:
+        """Whether the map holds ``key``."""
+        return self.slot_of(key) >= 0
+
+    @property
+    def pseudo_landmark_mask(self) -> np.ndarray:
+        """(N,) bool: which map slots are pseudo-landmarks (filter states, no terrain feature)."""
+        return is_pseudo_landmark(self.landmark_ids)
 
     # covariance blocks -------------------------------------------------------------------
     @property

@@ -53,7 +53,7 @@ and feeds it from
   the attitude at 0.1-0.25 deg (a landmark map that turns with the lander fits the images as
   well), and that error times the slant range misplaces every Lidar point.
 
-Two map slots are filter states but no terrain feature (``PSEUDO_LANDMARK_IDS``: never pruned,
+Two map slots are filter states but no terrain feature (keys.PseudoLandmark: never pruned,
 never a ground reference for the altimeter, left out of :class:`NavEstimate`): the DEM-fix bias,
 and the landing site that the HDA chose (:meth:`anchor_site`). The site enters as a point fixed
 to the pose of the map that chose it, so absolute corrections after the map move it with the
@@ -80,15 +80,10 @@ from . import features as FT
 from . import models as M
 from .consistency import ConsistencyConfig, ConsistencyMonitor, Detection
 from .icp import point_to_plane_icp
+from .keys import PSEUDO_LANDMARK_IDS, PseudoLandmark
 from .geometry import quat_to_matrix
 
 CAMERA_KINDS = ("optical", "thermal")
-# map slot of the DEM-fix bias (a pseudo-landmark: 3 states, never observed by a sensor track)
-DEM_BIAS_ID = -7
-# map slot of the landing site held relative to the terrain (:meth:`TerrainRelativeNavigator.anchor_site`)
-SITE_ID = -8
-# slots that are filter states but no terrain feature: never pruned, never a ground reference
-PSEUDO_LANDMARK_IDS = (DEM_BIAS_ID, SITE_ID)
 
 
 @dataclass(frozen=True)
@@ -280,7 +275,7 @@ class NavEstimate:
 
 
 def estimate_of(state: E.NavState) -> NavEstimate:
-    real = ~np.isin(state.landmark_ids, PSEUDO_LANDMARK_IDS)
+    real = ~state.pseudo_landmark_mask
     return NavEstimate(state.t_s, state.position_m.copy(), state.velocity_m_per_s.copy(), state.attitude_wxyz.copy(),
                        state.accel_bias_m_per_s2.copy(), state.gyro_bias_rad_per_s.copy(), state.robot_covariance,
                        state.landmarks_m[real].copy(), state.landmark_ids[real].copy())
@@ -444,8 +439,8 @@ class TerrainRelativeNavigator:
         sl = self._BLOCKS[det.block]
         P[sl, sl] += det.inflation
         st = replace(st, covariance=P)
-        if det.sensor.endswith(".dem") and st.landmark_index([DEM_BIAS_ID])[0] >= 0:
-            st = E.remove_landmarks(st, [DEM_BIAS_ID])
+        if det.sensor.endswith(".dem") and st.has(PseudoLandmark.DEM_BIAS):
+            st = E.remove_landmarks(st, [PseudoLandmark.DEM_BIAS])
         self.state = st
         w, V = np.linalg.eigh(det.inflation)
         self._event(det.t_s, "consistency", det.sensor, det.describe(), block=det.block, nis_sum=det.nis_sum,
@@ -479,7 +474,7 @@ class TerrainRelativeNavigator:
 
     def _prune(self, t_s: float) -> None:
         st = self.state
-        slots = st.landmark_index(list(PSEUDO_LANDMARK_IDS))
+        slots = st.landmark_index(PSEUDO_LANDMARK_IDS)
         slots = slots[slots >= 0]
         if len(slots):     # the DEM-fix bias and the site are no sensor tracks: they never time out
             seen = st.landmark_last_seen_s.copy()
@@ -511,29 +506,29 @@ class TerrainRelativeNavigator:
             raise ValueError(f"anchor_site: t_s must be finite, got {t_s!r}")
         self._advance_to(float(t_s))
         st = self.state
-        if st.landmark_index([SITE_ID])[0] >= 0:
-            st = E.remove_landmarks(st, [SITE_ID])
+        if st.has(PseudoLandmark.SITE):
+            st = E.remove_landmarks(st, [PseudoLandmark.SITE])
         Rsb = st.R_scene_body
         p, G_R, G_w = M.landmark_from_sensor_point(st.position_m, Rsb, np.eye(4), Rsb.T @ (site - st.position_m))
-        self.state = E.add_landmarks(st, [SITE_ID], p[None], G_R[None], G_w[None], (sig * sig * np.eye(3))[None],
-                                     float(t_s))
+        self.state = E.add_landmarks(st, [PseudoLandmark.SITE], p[None], G_R[None], G_w[None],
+                                     (sig * sig * np.eye(3))[None], float(t_s))
 
     def site_m(self) -> np.ndarray | None:
         """The anchored site's current estimate (scene frame), or None when none is anchored."""
         # Read without applying the buffered IMU samples: prediction never moves a landmark, and
         # the loop asks every tick, which would otherwise break up the batched covariance update.
         st = self._state
-        slot = int(st.landmark_index([SITE_ID])[0])
+        slot = st.slot_of(PseudoLandmark.SITE)
         return None if slot < 0 else st.landmarks_m[slot].copy()
 
     def _map_cap(self) -> int:
         """The landmark cap in slots: the anchored site takes none of the terrain features' room."""
-        return self.config.filter.max_landmarks + int(self._state.landmark_index([SITE_ID])[0] >= 0)
+        return self.config.filter.max_landmarks + int(self._state.has(PseudoLandmark.SITE))
 
     def site_relative_covariance(self) -> np.ndarray | None:
         """3x3 covariance of (site - position): how well the lander knows where it is over the site."""
         st = self.state
-        slot = int(st.landmark_index([SITE_ID])[0])
+        slot = st.slot_of(PseudoLandmark.SITE)
         if slot < 0:
             return None
         i = np.r_[M.P_SL.start:M.P_SL.stop, E.ROBOT_DIM + 3 * slot + np.arange(3)]
@@ -542,7 +537,7 @@ class TerrainRelativeNavigator:
 
     def release_site(self) -> None:
         """Forget the anchored site (the loop then flies its target as a fixed scene point)."""
-        self.state = E.remove_landmarks(self.state, [SITE_ID])
+        self.state = E.remove_landmarks(self.state, [PseudoLandmark.SITE])
 
     # -- IMU ---------------------------------------------------------------------------------
     def imu(self, t_s: float, specific_force_body_m_per_s2, angular_rate_body_rad_per_s) -> None:
@@ -927,7 +922,7 @@ class TerrainRelativeNavigator:
                 self._event(t_s, "dropout", lid.name + ".altimeter", "no ground reference (empty map)")
                 return None
             dist = np.linalg.norm(st.landmarks_m[:, :2] - foot[:2], axis=1)
-            dist[np.isin(st.landmark_ids, PSEUDO_LANDMARK_IDS)] = np.inf
+            dist[st.pseudo_landmark_mask] = np.inf
             near = np.flatnonzero(dist < max(self.config.altimeter_radius_m, 0.1 * range_m))
             if len(near) < 3:
                 self._event(t_s, "dropout", lid.name + ".altimeter", f"{len(near)} landmarks near the footprint")
@@ -1107,10 +1102,10 @@ class TerrainRelativeNavigator:
         cfg = self.config
         st = self.state
         sig2 = np.asarray(stationary, float)
-        slot = int(st.landmark_index([DEM_BIAS_ID])[0])
+        slot = st.slot_of(PseudoLandmark.DEM_BIAS)
         if slot < 0:
-            st = E.add_landmarks(st, [DEM_BIAS_ID], np.zeros((1, 3)), np.zeros((1, 3, E.ROBOT_DIM)), np.eye(3)[None],
-                                 sig2[None], t_s)
+            st = E.add_landmarks(st, [PseudoLandmark.DEM_BIAS], np.zeros((1, 3)), np.zeros((1, 3, E.ROBOT_DIM)),
+                                 np.eye(3)[None], sig2[None], t_s)
             self._dem_bias_t_s = t_s
             return st, st.n_landmarks - 1
         a = float(np.exp(-max(t_s - self._dem_bias_t_s, 0.0) / cfg.dem_fix_bias_tau_s))

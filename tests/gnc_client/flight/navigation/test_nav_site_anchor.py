@@ -13,6 +13,7 @@ import pytest
 from gnc_client.flight.navigation import ekf_slam as E
 from gnc_client.flight.navigation import fusion as FU
 from gnc_client.flight.navigation.geometry import quat_to_matrix, so3_log
+from gnc_client.flight.navigation.keys import PseudoLandmark
 
 from . import synthetic as S
 
@@ -98,16 +99,16 @@ def test_the_site_is_no_terrain_feature_and_outlives_the_track_timeout():
     traj = S.Trajectory()
     nav, _, _ = S.make_navigator(traj, rng)
     nav.anchor_site(0.0, traj.position(0.0) + np.array([0.0, 0.0, -600.0]))
-    assert FU.SITE_ID not in nav.estimate().landmark_ids
+    assert PseudoLandmark.SITE not in nav.estimate().landmark_ids
     t = _fly(nav, traj, 0.0, 3.0 * nav.config.filter.landmark_timeout_s)
     nav._prune(t)
     assert nav.site_m() is not None
     # it takes none of the terrain features' room under the landmark cap
     cap = nav.config.filter.max_landmarks
-    assert E.free_slots(nav.state, nav._map_cap()) == cap - int(np.sum(nav.state.landmark_ids != FU.SITE_ID))
+    assert E.free_slots(nav.state, nav._map_cap()) == cap - int(np.sum(nav.state.landmark_ids != PseudoLandmark.SITE))
     # a new site replaces the old one: one slot
     nav.anchor_site(t, traj.position(t) + np.array([5.0, 0.0, -590.0]))
-    assert int(np.sum(nav.state.landmark_ids == FU.SITE_ID)) == 1
+    assert int(np.sum(nav.state.landmark_ids == PseudoLandmark.SITE)) == 1
     nav.release_site()
     assert nav.site_m() is None and nav.site_relative_covariance() is None
 

@@ -4,6 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gnc_client.flight.navigation import dem_update as DU
 from gnc_client.flight.navigation.dem_match import DemGrid, match_cloud, translation_attitude_jacobian
 from gnc_client.flight.navigation.geometry import so3_exp
 
@@ -341,13 +342,13 @@ def test_the_fix_bias_covariance_takes_the_bootstrap_with_its_floors():
     boot[2, 2] = 0.01
     fix = DemFix(True, np.zeros(3), boot + 0.01 * np.eye(3), np.zeros((3, 3)), 100, 1.0, bootstrap_covariance=boot,
                  bootstrap_draws=8)
-    C = nav._dem_bias_covariance(fix)
+    C = DU.bias_covariance(fix, nav.config)
     w, V = np.linalg.eigh(C[:2, :2])
     np.testing.assert_allclose(w, [0.25, 25.0], rtol=1e-9)            # the across-axis floor, 0.5 m
     assert abs(V[:, 1] @ u) > 0.999
     assert C[2, 2] == pytest.approx(0.64)
     plain = DemFix(True, np.zeros(3), np.eye(3), np.zeros((3, 3)), 100, 1.0)
-    np.testing.assert_allclose(np.diag(nav._dem_bias_covariance(plain)), [16.0, 16.0, 0.64])
+    np.testing.assert_allclose(np.diag(DU.bias_covariance(plain, nav.config)), [16.0, 16.0, 0.64])
 
 
 def test_a_fix_is_used_only_along_the_directions_it_knows_better_than_the_filter():
@@ -361,16 +362,16 @@ def test_a_fix_is_used_only_along_the_directions_it_knows_better_than_the_filter
     fix = DemFix(True, np.zeros(3), boot + 0.01 * np.eye(3), np.zeros((3, 3)), 100, 1.0, bootstrap_covariance=boot,
                  bootstrap_draws=6)
     narrow = np.diag([100.0, 100.0, 4.0])               # 10 m position sigma: 30 m > 2 x 10 m, the axis is dropped
-    Q = nav._dem_fix_directions(nav._dem_bias_covariance(fix), True, narrow, extent_cells=40.0)
+    Q = DU.fix_directions(DU.bias_covariance(fix, nav.config), True, narrow, 40.0, nav.config)
     assert Q.shape == (2, 3)
     assert abs(Q[0, :2] @ axis) < 1e-9 and abs(abs(Q[0, 0]) - 1.0) < 1e-9
     np.testing.assert_array_equal(Q[-1], [0.0, 0.0, 1.0])
     wide = np.diag([400.0, 400.0, 4.0])                 # 20 m: 30 m <= 40 m, both kept
-    assert nav._dem_fix_directions(nav._dem_bias_covariance(fix), True, wide, extent_cells=40.0).shape == (3, 3)
-    np.testing.assert_array_equal(nav._dem_fix_directions(nav._dem_bias_covariance(fix), True, wide, extent_cells=10.0),
+    assert DU.fix_directions(DU.bias_covariance(fix, nav.config), True, wide, 40.0, nav.config).shape == (3, 3)
+    np.testing.assert_array_equal(DU.fix_directions(DU.bias_covariance(fix, nav.config), True, wide, 10.0, nav.config),
                                   [[0.0, 0.0, 1.0]])
     plain = DemFix(True, np.zeros(3), np.eye(3), np.zeros((3, 3)), 100, 1.0)   # no bootstrap: the old rule
-    assert nav._dem_fix_directions(nav._dem_bias_covariance(plain), False, narrow, extent_cells=40.0).shape == (3, 3)
+    assert DU.fix_directions(DU.bias_covariance(plain, nav.config), False, narrow, 40.0, nav.config).shape == (3, 3)
 
 
 def test_the_bias_slot_never_takes_a_sigma_the_fix_would_not_be_used_with():
@@ -378,7 +379,7 @@ def test_the_bias_slot_never_takes_a_sigma_the_fix_would_not_be_used_with():
 
     nav = FU.TerrainRelativeNavigator.__new__(FU.TerrainRelativeNavigator)
     nav.config = FU.NavigatorConfig(dem_fix_max_bias_to_position_sigma=2.0)
-    C = nav._cap_to_position(np.diag([1.0, 900.0, 0.5]), np.diag([100.0, 100.0, 4.0]))
+    C = DU.cap_to_position(np.diag([1.0, 900.0, 0.5]), np.diag([100.0, 100.0, 4.0]), nav.config)
     np.testing.assert_allclose(C, np.diag([1.0, 400.0, 0.5]), atol=1e-9)      # 30 m along y capped at 2 x 10 m
 
 
@@ -389,15 +390,15 @@ def test_the_bootstrap_scale_scales_only_the_bootstrap_share():
     boot = np.diag([4.0, 9.0, 0.25])
     fix = DemFix(True, np.ones(3), boot + 0.5 * np.eye(3), np.zeros((3, 3)), 100, 1.0, bootstrap_covariance=boot,
                  bootstrap_draws=6)
-    half = FU._scale_bootstrap(fix, 0.5)
+    half = DU.scale_bootstrap(fix, 0.5)
     np.testing.assert_allclose(half.bootstrap_covariance, 0.5 * boot)
     np.testing.assert_allclose(half.covariance, 0.5 * boot + 0.5 * np.eye(3))
     np.testing.assert_array_equal(half.offset_m, fix.offset_m)
-    assert FU._scale_bootstrap(fix, 1.0) is fix
+    assert DU.scale_bootstrap(fix, 1.0) is fix
     plain = DemFix(True, np.ones(3), np.eye(3), np.zeros((3, 3)), 100, 1.0)
-    assert FU._scale_bootstrap(plain, 0.5) is plain
+    assert DU.scale_bootstrap(plain, 0.5) is plain
     with pytest.raises(ValueError, match="dem_fix_bootstrap_variance_scale"):
-        FU._scale_bootstrap(fix, 0.0)
+        DU.scale_bootstrap(fix, 0.0)
 
 
 #: the NavigatorConfig fields a prior DEM's sigma scales (all in metres)
@@ -420,7 +421,7 @@ def test_dem_fix_floors_follow_the_prior_dems_sigma():
     nav = FU.TerrainRelativeNavigator.__new__(FU.TerrainRelativeNavigator)
     nav.config = half
     plain = DemFix(True, np.zeros(3), np.eye(3), np.zeros((3, 3)), 100, 1.0)
-    np.testing.assert_allclose(np.diag(nav._dem_bias_covariance(plain)), [4.0, 4.0, 0.16])   # 2 m, 2 m, 0.4 m
+    np.testing.assert_allclose(np.diag(DU.bias_covariance(plain, nav.config)), [4.0, 4.0, 0.16])   # 2 m, 2 m, 0.4 m
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="dem_sigma_m"):
             FU.dem_fix_config_for(base, bad)

@@ -54,15 +54,15 @@ def test_camera_only_delayed_start():
 
 
 def _count_triangulations(monkeypatch):
-    from gnc_client.flight.navigation import fusion as FU
+    from gnc_client.flight.navigation import camera_front as CF
     calls = []
-    real = FU._triangulate
+    real = CF.triangulate
 
     def counting(*a, **k):
         calls.append(1)
         return real(*a, **k)
 
-    monkeypatch.setattr(FU, "_triangulate", counting)
+    monkeypatch.setattr(CF, "triangulate", counting)
     return calls
 
 

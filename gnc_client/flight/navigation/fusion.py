@@ -10,8 +10,9 @@ state from
 * camera or thermal frames (``camera_frame``, or ``camera_tracks`` with ready-made tracks):
   pinhole bearing updates of mapped landmarks; new landmarks from Lidar depth or delayed start
   (:mod:`~gnc_client.flight.navigation.camera_front`).
-* Lidar frames (``lidar_frame``): elevation-image tracks, the altimeter or the DEM fix, and the ICP
-  velocity aid (:mod:`~gnc_client.flight.navigation.lidar_front`).
+* Lidar frames (``lidar_frame``, in :mod:`~gnc_client.flight.navigation.lidar_inputs`):
+  elevation-image tracks, the altimeter or the DEM fix, and the ICP velocity aid
+  (:mod:`~gnc_client.flight.navigation.lidar_front`).
 * the absolute updates of :mod:`~gnc_client.flight.navigation.updates` and
   :mod:`~gnc_client.flight.navigation.dem_update`: the star-tracker attitude (``attitude_fix``),
   the altimeter (``altimeter``), the Lidar-to-DEM fix (``dem_fix``), the map-relative position fix
@@ -36,71 +37,30 @@ re-exported here.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Callable
 
-import cv2
 import numpy as np
 
 from . import camera_front as CF
 from . import dem_update as DU
 from . import ekf_slam as E
 from . import features as FT
-from . import lidar_front as LF
 from . import models as M
 from . import updates as U
 from .config import (CAMERA_KINDS, DEM_FIX_FLOORS_REFERENCE_SIGMA_M, CameraMount, LidarMount,  # noqa: F401
                      NavigatorConfig, dem_fix_config_for)
 from .consistency import ConsistencyMonitor, Detection
+from .estimate import NavEstimate, count_updates, estimate_of, points_from_ranges  # noqa: F401
 from .keys import PSEUDO_LANDMARK_IDS, PseudoLandmark
+from .lidar_inputs import LidarInputs
 
 __all__ = ["CAMERA_KINDS", "DEM_FIX_FLOORS_REFERENCE_SIGMA_M", "CameraMount", "LidarMount", "NavEstimate",
            "NavigatorConfig", "PseudoLandmark", "TerrainRelativeNavigator", "dem_fix_config_for", "estimate_of",
            "points_from_ranges"]
 
 
-@dataclass(frozen=True)
-class NavEstimate:
-    t_s: float
-    position_m: np.ndarray
-    velocity_m_per_s: np.ndarray
-    attitude_wxyz: np.ndarray
-    accel_bias_m_per_s2: np.ndarray
-    gyro_bias_rad_per_s: np.ndarray
-    covariance: np.ndarray            # robot error-state covariance 15x15 (p, v, dtheta, ba, bg)
-    landmarks_m: np.ndarray
-    landmark_ids: np.ndarray
-
-    @property
-    def position_covariance(self) -> np.ndarray:
-        return self.covariance[0:3, 0:3]
-
-    @property
-    def velocity_covariance(self) -> np.ndarray:
-        return self.covariance[3:6, 3:6]
-
-    @property
-    def attitude_covariance(self) -> np.ndarray:
-        return self.covariance[6:9, 6:9]
-
-
-def estimate_of(state: E.NavState) -> NavEstimate:
-    real = ~state.pseudo_landmark_mask
-    return NavEstimate(state.t_s, state.position_m.copy(), state.velocity_m_per_s.copy(), state.attitude_wxyz.copy(),
-                       state.accel_bias_m_per_s2.copy(), state.gyro_bias_rad_per_s.copy(), state.robot_covariance,
-                       state.landmarks_m[real].copy(), state.landmark_ids[real].copy())
-
-
-def points_from_ranges(ranges_m: np.ndarray, directions_sensor: np.ndarray) -> np.ndarray:
-    """Lidar points in the sensor frame from ranges (H, W) or (N,) and unit beam directions (..., 3)."""
-    r = np.asarray(ranges_m, float)
-    d = np.asarray(directions_sensor, float)
-    if d.shape != r.shape + (3,):
-        raise ValueError(f"points_from_ranges: directions shape {d.shape} must be ranges shape {r.shape} + (3,)")
-    return r[..., None] * d
-
-
-class TerrainRelativeNavigator:
+class TerrainRelativeNavigator(LidarInputs):
     """The navigation block of the loop (thin orchestration over :mod:`ekf_slam`)."""
 
     def __init__(self, state: E.NavState, gravity: E.GravityFn, cameras: list[CameraMount] = (),
@@ -240,8 +200,6 @@ class TerrainRelativeNavigator:
         self.state, lost = E.prune_landmarks(st, t_s, self.config.filter.landmark_timeout_s)
 
     # -- the landing site, held relative to the terrain ----------------------------------------
-
-    # -- the landing site, held relative to the terrain ----------------------------------------
     def anchor_site(self, t_s: float, site_m, placement_sigma_m: float = 0.0) -> None:
         """Hold ``site_m`` (scene frame) as the terrain point that the HDA map put there at ``t_s``
         (:func:`updates.anchor_site_update`). ``placement_sigma_m``: the site's own placement noise
@@ -359,129 +317,6 @@ class TerrainRelativeNavigator:
         self.state = CF.init_camera_landmarks(self.state, cam, t_s, ids, uv, sig, depth, self._lidar_synced(t_s),
                                               self._anchors, self._map_cap(), self.lidar, self.config)
 
-    # -- Lidar -------------------------------------------------------------------------------
-    def lidar_frame(self, t_s: float, points_sensor_m: np.ndarray | None) -> None:
-        """One Lidar frame: features on the elevation image, altimeter, velocity aid."""
-        lid = self.lidar
-        if lid is None:
-            raise ValueError("lidar_frame: this navigator has no LidarMount")
-        if points_sensor_m is None:
-            self._event(t_s, "dropout", lid.name, "missing frame")
-            return
-        pts = np.asarray(points_sensor_m, float)
-        if pts.ndim == 2 and pts.shape[1] == 3:
-            grid = FT.organise_points(pts, lid.grid_shape, lid.hfov_rad)
-        elif pts.ndim == 3 and pts.shape[2] == 3:
-            grid = pts
-        else:
-            raise ValueError(f"lidar_frame: points_sensor_m must be (N, 3) or (H, W, 3), got {pts.shape}")
-        valid = np.all(np.isfinite(grid), axis=2)
-        if valid.sum() < 50:
-            self._event(t_s, "dropout", lid.name, f"only {int(valid.sum())} valid returns")
-            self._lidar_prev = None
-            self.ledgers[lid.name].reset()
-            self._lidar_track_points = {}
-            return
-        self._frame_seen(lid.name, t_s)
-        self._advance_to(t_s)
-        T = lid.T_body_sensor
-        Rsb = self.state.R_scene_body
-        R_ss = Rsb @ T[:3, :3]
-        c = self.state.position_m + Rsb @ T[:3, 3]
-        flat = grid[valid]
-        # velocity aid from the previous cloud
-        if self.config.velocity_aid and self._lidar_prev is not None:
-            self._icp_velocity(t_s, flat, R_ss, c)
-        if self.config.lidar_landmarks:
-            self._lidar_landmark_frame(t_s, grid, R_ss, c)
-        # absolute fix on the prior DEM (it contains the altimeter); else the altimeter: centre beams
-        if self.dem is not None:
-            if t_s - self._last_dem_fix_t_s >= self.config.dem_fix_period_s:
-                self._last_dem_fix_t_s = t_s
-                self.dem_fix(t_s, flat)
-        else:
-            r = LF.centre_range(grid)
-            if r is not None:
-                self.altimeter(t_s, r)
-        self._lidar_prev = {"t_s": t_s, "points_sensor": flat, "points_scene": flat @ R_ss.T + c,
-                            "R_scene_sensor": R_ss, "c": c}
-
-    def _lidar_landmark_frame(self, t_s: float, grid: np.ndarray, R_ss: np.ndarray, c: np.ndarray) -> None:
-        """Features of the Lidar relief image -> 3-D landmark observations, where it shows relief.
-
-        Low down the beams are finer than any relief the range noise lets through, and the
-        features of a noise image are noise: at the true poses of two default descents, below
-        40 m every track between frames 1 s apart was wrong by metres. Below
-        ``lidar_min_relief_sigmas`` range sigmas of relief the frame gives no tracks.
-        """
-        lid = self.lidar
-        H, W = grid.shape[:2]
-        img, relief_m = FT.lidar_relief_image(grid, R_ss, return_spread=True)
-        if relief_m < self.config.lidar_min_relief_sigmas * lid.sigma_range_m:
-            self.ledgers[lid.name].reset()
-            self._lidar_track_points = {}
-            return
-        scale = max(1, int(np.ceil(256 / min(H, W))))
-        if scale > 1:
-            img = cv2.resize(img, (W * scale, H * scale), interpolation=cv2.INTER_LINEAR)
-        obs = self.ledgers[lid.name].update(img, t_s)
-        uv = obs.uv_px / scale
-        ui = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
-        vi = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
-        normals = FT.organised_normals(grid, vi, ui)
-        # A keypoint on an occlusion edge moves over the ground with the viewpoint, and one
-        # next to a missed beam has no normal: both are left out (NaN rows are dropped).
-        normals[FT.depth_step_mask(grid, vi, ui, lid.pixel_angle_rad, lid.sigma_range_m)] = np.nan
-        ids, y = np.asarray(obs.track_ids, np.int64), FT.organised_points_at(grid, uv)
-        seen_before = np.isin(ids, np.fromiter(self._lidar_track_points.keys(), np.int64))
-        keep, confirmed = self._lidar_track_check(ids, y, normals, R_ss, c)
-        n_seen = int(np.count_nonzero(seen_before & np.all(np.isfinite(y), axis=1)))
-        if n_seen and np.count_nonzero(confirmed) < self.config.lidar_min_track_pass_fraction * n_seen:
-            return      # most re-sighted tracks moved on the ground: this frame's matches are not trusted
-        self.lidar_tracks(t_s, ids[keep], y[keep], normals[keep], may_initialise=confirmed[keep])
-
-    def _lidar_track_check(self, ids: np.ndarray, y: np.ndarray, normals: np.ndarray, R_ss: np.ndarray,
-                           c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Which Lidar tracks to use and which may start a landmark (:func:`lidar_front.track_check`);
-        the sightings are kept for the next frame's check."""
-        keep, confirmed, self._lidar_track_points = LF.track_check(ids, y, normals, R_ss, c, self._lidar_track_points,
-                                                                   self.lidar, self.config)
-        return keep, confirmed
-
-    def lidar_tracks(self, t_s: float, track_ids, points_sensor_m, normals_sensor=None,
-                     may_initialise=None) -> E.UpdateReport:
-        """Correct with Lidar feature tracks (3-D points in the Lidar frame) and map new ones.
-
-        ``normals_sensor`` (k, 3): the surface normal at each point (see
-        :func:`models.lidar_point_noise`); None: the noise is taken across the beam only.
-        ``may_initialise`` (k,) bool: which unmapped tracks may start a landmark (default all).
-        """
-        lid = self.lidar
-        self._advance_to(t_s)
-        ids = np.asarray(track_ids, np.int64).reshape(-1)
-        y = np.asarray(points_sensor_m, float).reshape(-1, 3)
-        nrm = None if normals_sensor is None else np.asarray(normals_sensor, float).reshape(-1, 3)
-        if nrm is not None and nrm.shape != y.shape:
-            raise ValueError(f"lidar_tracks: normals_sensor must have shape {y.shape}, got {nrm.shape}")
-        init = np.ones(len(ids), bool) if may_initialise is None else np.asarray(may_initialise, bool).reshape(-1)
-        if init.shape != ids.shape:
-            raise ValueError(f"lidar_tracks: may_initialise must have shape {ids.shape}, got {init.shape}")
-        finite = np.all(np.isfinite(y), axis=1)
-        if nrm is not None:
-            finite &= np.all(np.isfinite(nrm), axis=1)
-        ids, y, init = ids[finite], y[finite], init[finite]
-        nrm = None if nrm is None else nrm[finite]
-        sig_lat = lid.sigma_keypoint_px * lid.pixel_angle_rad
-        mapped = self.state.landmark_index(ids) >= 0
-        self.state, rep = E.observe_points(self.state, ids[mapped], y[mapped], lid.T_body_sensor, lid.sigma_range_m,
-                                           sig_lat, self.config.filter.gate_probability,
-                                           None if nrm is None else nrm[mapped])
-        self.reports.append(rep)
-        self.state = LF.init_lidar_landmarks(self.state, t_s, ids, y, nrm, np.flatnonzero(~mapped & init),
-                                             self._map_cap(), lid, self.config)
-        self._prune(t_s)
-        return rep
-
     # -- absolute updates (the maths in updates.py and dem_update.py) ----------------------------
     def altimeter(self, t_s: float, range_m: float) -> E.UpdateReport | None:
         """Lidar boresight range to the ground (:func:`updates.altimeter_update`)."""
@@ -503,34 +338,8 @@ class TerrainRelativeNavigator:
         return rep
 
     def update_counts(self) -> dict[str, dict[str, int]]:
-        """Accepted and gate-rejected observations so far, by source.
-
-        Landmark observations are counted by the sensor whose track made the landmark (each
-        ledger has its own id range), so a Lidar range to a camera landmark counts for that
-        camera; the others by kind (altimeter, dem_fix, velocity, position_fix, attitude).
-        """
-        bases = sorted((led.id_base, name) for name, led in self.ledgers.items())
-        out: dict[str, dict[str, int]] = {}
-
-        def add(source: str, key: str, n: int) -> None:
-            if n:
-                d = out.setdefault(source, {"accepted": 0, "rejected": 0})
-                d[key] += int(n)
-
-        starts = np.array([b for b, _ in bases], dtype=np.int64)
-        for rep in self.reports:
-            if rep.kind in ("pinhole", "lidar_point"):
-                for key, ids in (("accepted", rep.accepted_ids), ("rejected", rep.rejected_ids)):
-                    ids = np.asarray(ids, dtype=np.int64)
-                    if ids.size == 0 or starts.size == 0:
-                        continue
-                    which = np.searchsorted(starts, ids, side="right") - 1
-                    for k in np.unique(which[which >= 0]):
-                        add(bases[int(k)][1], key, int(np.sum(which == k)))
-            else:
-                add(rep.kind, "accepted", rep.n_accepted)
-                add(rep.kind, "rejected", len(rep.rejected_ids))
-        return out
+        """Accepted and gate-rejected observations so far, by source (:func:`estimate.count_updates`)."""
+        return count_updates(self.reports, {name: led.id_base for name, led in self.ledgers.items()})
 
     def dem_fix(self, t_s: float, points_sensor_m: np.ndarray) -> E.UpdateReport | None:
         """Register one Lidar cloud (sensor frame, (N, 3)) on :attr:`dem` -> 3-D position fix
@@ -567,21 +376,6 @@ class TerrainRelativeNavigator:
             self._dem_rejects = 0
             self.dem_fixes += 1
         return rep
-
-    def _icp_velocity(self, t_s: float, flat: np.ndarray, R_ss: np.ndarray, c: np.ndarray) -> None:
-        """The ICP velocity aid from the previous Lidar cloud (:func:`lidar_front.icp_velocity`)."""
-        a = np.zeros(3)
-        if self._last_imu is not None:
-            f, _ = self._last_imu
-            a = self.state.R_scene_body @ (f - self.state.accel_bias_m_per_s2) + self.gravity(self.state.position_m)
-        aid, reason, warn = LF.icp_velocity(self._lidar_prev, t_s, flat, R_ss, c, a, self.lidar, self.config)
-        if aid is None:
-            if reason:
-                self._event(t_s, "dropout", self.lidar.name + ".velocity", reason, warn=warn)
-            return
-        self.state, rep = U.velocity_update(self.state, aid, self.config)
-        self.reports.append(rep)
-        self._watch(self.lidar.name + ".velocity", t_s, rep, "velocity", rep.innovation_to_scene, rep.innovation)
 
     def velocity_aid(self, t_s: float, velocity_m_per_s, covariance) -> E.UpdateReport | None:
         """Scene-frame velocity measurement with its 3x3 covariance (:func:`updates.velocity_update`)."""

@@ -20,9 +20,11 @@ optical frame (ranges + beam directions convert with ``fusion.points_from_ranges
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from . import ekf_slam as E
+from . import features as FT
 from . import models as M
 from .camera_front import spread
 from .config import LidarMount, NavigatorConfig
@@ -37,6 +39,32 @@ def centre_range(grid: np.ndarray) -> float | None:
     centre = grid[max(cy - 1, 0):cy + 2, max(cx - 1, 0):cx + 2].reshape(-1, 3)
     centre = centre[np.all(np.isfinite(centre), axis=1)]
     return float(np.median(centre[:, 2])) if len(centre) else None
+
+
+def relief_tracks(grid: np.ndarray, R_ss: np.ndarray, ledger: FT.TrackLedger, t_s: float, lidar: LidarMount,
+                  config: NavigatorConfig):
+    """Tracks of the Lidar relief image: ``(ids, points_sensor_m, normals_sensor)``, or None where
+    the frame shows no relief above the range noise (``lidar_min_relief_sigmas``).
+
+    Low down the beams are finer than any relief the range noise lets through, and the features
+    of a noise image are noise. ``ledger`` (the Lidar's track ledger) takes the frame.
+    """
+    H, W = grid.shape[:2]
+    img, relief_m = FT.lidar_relief_image(grid, R_ss, return_spread=True)
+    if relief_m < config.lidar_min_relief_sigmas * lidar.sigma_range_m:
+        return None
+    scale = max(1, int(np.ceil(256 / min(H, W))))
+    if scale > 1:
+        img = cv2.resize(img, (W * scale, H * scale), interpolation=cv2.INTER_LINEAR)
+    obs = ledger.update(img, t_s)
+    uv = obs.uv_px / scale
+    ui = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
+    vi = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
+    normals = FT.organised_normals(grid, vi, ui)
+    # A keypoint on an occlusion edge moves over the ground with the viewpoint, and one
+    # next to a missed beam has no normal: both are left out (NaN rows are dropped).
+    normals[FT.depth_step_mask(grid, vi, ui, lidar.pixel_angle_rad, lidar.sigma_range_m)] = np.nan
+    return np.asarray(obs.track_ids, np.int64), FT.organised_points_at(grid, uv), normals
 
 
 def track_check(ids: np.ndarray, y: np.ndarray, normals: np.ndarray, R_ss: np.ndarray, c: np.ndarray,

@@ -238,7 +238,9 @@ class Mount:
 
 
 # Fault injection, per sensor ([sensors.<name>.fault]). A fault acts on the truth side, in the
-# plant, between the sensor and the flight software, over scene time [start_s, end_s).
+# plant, between the sensor and the flight software, over scene time [start_s, end_s), or from
+# the first tick at or below the true height start_altitude_m (to end_altitude_m): a fault at a
+# phase of the descent rather than at a time, whatever the dispersion makes of the timeline.
 FAULT_NEVER_S = 1e9
 
 
@@ -251,6 +253,12 @@ class ImagerFault:
                      doc="none | fail | dropout | stuck | blind")
     start_s: float = spec(0.0, lo=-1e9, hi=1e9, doc="scene time the fault begins")
     end_s: float = spec(FAULT_NEVER_S, lo=-1e9, hi=1e9, doc="scene time the fault ends (default 1e9: never)")
+    start_altitude_m: float = spec(None, lo=0.0, hi=1e6,
+                                   doc="instead of start_s: the fault acts from the first tick whose true height "
+                                       "above the ground is at or below this")
+    end_altitude_m: float = spec(None, lo=0.0, hi=1e6,
+                                 doc="instead of end_s: the fault ends at the first tick at or below this true "
+                                     "height (below start_altitude_m)")
     dropout_probability: float = spec(0.0, lo=0.0, hi=1.0, doc="mode dropout: the chance that each frame is lost")
     blind_level: str = spec("saturated", choices=("saturated", "black"),
                             doc="mode blind: saturated (into the sun) or black (a shadow the camera sees nothing in)")
@@ -265,6 +273,12 @@ class LidarFault:
                      doc="none | fail | dropout | stuck | bias")
     start_s: float = spec(0.0, lo=-1e9, hi=1e9, doc="scene time the fault begins")
     end_s: float = spec(FAULT_NEVER_S, lo=-1e9, hi=1e9, doc="scene time the fault ends (default 1e9: never)")
+    start_altitude_m: float = spec(None, lo=0.0, hi=1e6,
+                                   doc="instead of start_s: the fault acts from the first tick whose true height "
+                                       "above the ground is at or below this")
+    end_altitude_m: float = spec(None, lo=0.0, hi=1e6,
+                                 doc="instead of end_s: the fault ends at the first tick at or below this true "
+                                     "height (below start_altitude_m)")
     dropout_probability: float = spec(0.0, lo=0.0, hi=1.0, doc="mode dropout: the chance that each frame is lost")
     bias_m: float = spec(0.0, lo=-1000.0, hi=1000.0, doc="mode bias: added to every range along its beam")
 
@@ -278,6 +292,12 @@ class StarTrackerFault:
                      doc="none | fail | dropout | stuck | bias")
     start_s: float = spec(0.0, lo=-1e9, hi=1e9, doc="scene time the fault begins")
     end_s: float = spec(FAULT_NEVER_S, lo=-1e9, hi=1e9, doc="scene time the fault ends (default 1e9: never)")
+    start_altitude_m: float = spec(None, lo=0.0, hi=1e6,
+                                   doc="instead of start_s: the fault acts from the first tick whose true height "
+                                       "above the ground is at or below this")
+    end_altitude_m: float = spec(None, lo=0.0, hi=1e6,
+                                 doc="instead of end_s: the fault ends at the first tick at or below this true "
+                                     "height (below start_altitude_m)")
     dropout_probability: float = spec(0.0, lo=0.0, hi=1.0, doc="mode dropout: the chance that each answer is lost")
     bias_arcsec: float = spec(0.0, lo=-36000.0, hi=36000.0, doc="mode bias: attitude error across the boresight")
 
@@ -418,6 +438,10 @@ class Guidance:
     plan_thrust_max_fraction: float = spec(0.9, lo=0.3, hi=1.0,
                                            doc="plans use this share of thrust_max_N: the rest is the "
                                                "controller's margin against a late, bang-bang brake")
+    cutoff_altitude_m: float = spec(0.0, lo=0.0, hi=1000.0,
+                                    doc="engine cut-off: at or below this height above the target the engine is "
+                                        "shut and the lander falls freely to touchdown, as in the paper's TG-to-TD "
+                                        "phase (0: powered all the way down; at most terminal_gate_altitude_m)")
 
 
 @dataclass(frozen=True)
@@ -436,6 +460,8 @@ class Navigation:
     dem_fix_bootstrap_draws: int = spec(0, lo=0, hi=64,
                                         doc="re-fit each Lidar-to-DEM fix on this many fresh draws of the DEM error and "
                                             "use their spread as its covariance (0: fixed floors; README Navigation)")
+    dem_fix: bool = spec(True, doc="absolute 3-D fixes from Lidar clouds registered on the orbital DEM (needs "
+                                   "map_relative; false: the DEM serves only as the altimeter's ground height)")
     mode: str = spec("slam", choices=("slam", "imu_only"),
                      doc="imu_only: dead reckoning from the initial estimate (no sensor aiding), for comparison")
 
@@ -470,6 +496,12 @@ class Hda:
                                        "filter as a point correlated with the pose of the map that chose it, so "
                                        "later absolute fixes move it with the lander (false: fly it as a fixed "
                                        "scene point)")
+    plane_fit: str = spec("lstsq", choices=("lstsq", "lmeds"),
+                          doc="Lidar plane fit per footprint: lstsq (least squares, fast) or lmeds (least median "
+                              "of squares, the paper's: robust to a block inside the footprint, slower)")
+    reach_shrink: float = spec(1.0, lo=0.0, hi=1.0, lo_open=True,
+                               doc="scale of the reachability ellipse's semi-axes (1: the ballistic-plus-divert "
+                                   "ellipse; the paper shrank it, e.g. 0.5, where G-FOLD reached less)")
     scan_dither_max: int = spec(3, lo=1, hi=8,
                                 doc="HDA Lidar mosaic: up to this many x this many scans per cycle, offset by "
                                     "fractions of a beam, where one scan's beams are sparser than the map cells")
@@ -642,8 +674,15 @@ def _build(ctx: _Ctx, cls: type, table: dict, prefix: str):
     return cls(**kwargs)
 
 
-def _cross_check(ctx: _Ctx, s: Scene) -> None:
-    """Rules that tie several keys together."""
+def _raw_fault_table(raw: dict, sensor: str) -> dict:
+    """``[sensors.<sensor>.fault]`` as written in the file ({} when absent)."""
+    table = raw.get("sensors", {}).get(sensor, {}).get("fault", {}) if isinstance(raw, dict) else {}
+    return table if isinstance(table, dict) else {}
+
+
+def _cross_check(ctx: _Ctx, s: Scene, raw: dict | None = None) -> None:
+    """Rules that tie several keys together (``raw``: the file's tables as written)."""
+    raw = raw or {}
     L = s.lander
     if L.dry_mass_kg >= L.wet_mass_kg:
         ctx.fail("lander.dry_mass_kg", f"must be below lander.wet_mass_kg ({L.wet_mass_kg})", L.dry_mass_kg)
@@ -705,10 +744,15 @@ def _cross_check(ctx: _Ctx, s: Scene) -> None:
     if li.range_min_m >= li.range_max_m:
         ctx.fail("sensors.lidar.range_min_m", f"must be below range_max_m ({li.range_max_m})", li.range_min_m)
     for name in FAULT_SENSORS:
-        _check_fault(ctx, f"sensors.{name}", getattr(s.sensors, name))
+        _check_fault(ctx, f"sensors.{name}", getattr(s.sensors, name), _raw_fault_table(raw, name))
     names = [p.name for p in s.plumes]
     if len(set(names)) != len(names):
         ctx.fail("plumes", "plume names must be unique", names)
+    G = s.guidance
+    if G.cutoff_altitude_m > G.terminal_gate_altitude_m:
+        ctx.fail("guidance.cutoff_altitude_m",
+                 f"must not exceed guidance.terminal_gate_altitude_m ({G.terminal_gate_altitude_m})",
+                 G.cutoff_altitude_m)
     if s.hda.stop_altitude_m >= s.hda.start_altitude_m:
         ctx.fail("hda.stop_altitude_m", f"must be below hda.start_altitude_m ({s.hda.start_altitude_m})", s.hda.stop_altitude_m)
 
@@ -717,12 +761,24 @@ def _cross_check(ctx: _Ctx, s: Scene) -> None:
 FAULT_SENSORS = ("camera", "thermal", "lidar", "star_tracker")
 
 
-def _check_fault(ctx: _Ctx, key: str, sensor: Any) -> None:
-    """A fault's keys must fit its mode: a window that ends after it begins, and each mode's
-    parameter set only for that mode (a parameter the mode ignores is a mistake, not a no-op)."""
+def _check_fault(ctx: _Ctx, key: str, sensor: Any, raw_table: dict | None = None) -> None:
+    """A fault's keys must fit its mode: one start (a time or a height) and at most one end, a
+    window that ends after it begins, and each mode's parameter set only for that mode (a
+    parameter the mode ignores is a mistake, not a no-op). ``raw_table``: the fault table as
+    written (which keys were given: a default cannot tell)."""
     f = sensor.fault
     k = f"{key}.fault"
-    if f.end_s <= f.start_s:
+    given = set(raw_table or ())
+    if "start_s" in given and "start_altitude_m" in given:
+        ctx.fail(f"{k}.start_altitude_m", f"exactly one of start_s and start_altitude_m may be given "
+                                          f"(start_s is {f.start_s})", f.start_altitude_m)
+    if "end_s" in given and "end_altitude_m" in given:
+        ctx.fail(f"{k}.end_altitude_m", f"at most one of end_s and end_altitude_m may be given "
+                                        f"(end_s is {f.end_s})", f.end_altitude_m)
+    if f.start_altitude_m is not None and f.end_altitude_m is not None and f.end_altitude_m >= f.start_altitude_m:
+        ctx.fail(f"{k}.end_altitude_m", f"must be below {k}.start_altitude_m ({f.start_altitude_m}): the "
+                                        "lander descends", f.end_altitude_m)
+    if f.start_altitude_m is None and f.end_s <= f.start_s:
         ctx.fail(f"{k}.end_s", f"must be after {k}.start_s ({f.start_s})", f.end_s)
     if f.mode == "dropout" and f.dropout_probability <= 0.0:
         ctx.fail(f"{k}.dropout_probability", "must be > 0 when mode = 'dropout'", f.dropout_probability)
@@ -750,7 +806,7 @@ def parse_scene(text: str, source: str = "<string>") -> Scene:
     scene = _build(ctx, Scene, raw, "")
     scene = dataclasses.replace(scene, source_path=str(source), source_label=str(source),
                                 source_sha256=hashlib.sha256(text.encode("utf-8")).hexdigest())
-    _cross_check(ctx, scene)
+    _cross_check(ctx, scene, raw)
     return scene
 
 

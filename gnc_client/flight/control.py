@@ -242,11 +242,11 @@ class ControllerParams:
 
     @classmethod
     def from_scene(cls, scene: Any, **overrides: Any) -> "ControllerParams":
-        """Terminal gate and descent speed from ``[guidance]``, the pointing cone from
-        ``[lander] pointing_max_deg``; everything else from the defaults or ``overrides``."""
+        """Terminal gate, descent speed and engine cut-off from ``[guidance]``, the pointing cone
+        from ``[lander] pointing_max_deg``; everything else from the defaults or ``overrides``."""
         kw: dict[str, Any] = {}
         g = getattr(scene, "guidance", None)
-        for name in ("terminal_gate_altitude_m", "terminal_descent_speed_m_per_s"):
+        for name in ("terminal_gate_altitude_m", "terminal_descent_speed_m_per_s", "cutoff_altitude_m"):
             if g is not None and hasattr(g, name):
                 kw[name] = getattr(g, name)
         req = getattr(scene, "requirements", None)
@@ -447,7 +447,8 @@ def control_command(t_s: float, position_m, velocity_m_per_s, mass_kg: float, re
 
 
 class Controller:
-    """Stateful wrapper: holds the current reference and target and latches the terminal phase."""
+    """Stateful wrapper: holds the current reference and target and latches the terminal phase
+    and the engine cut-off."""
 
     def __init__(self, params: ControllerParams, vehicle: VehicleParams, gravity: GravityModel,
                  reference: ReferenceTrajectory | None = None, target_m=None) -> None:
@@ -467,6 +468,9 @@ class Controller:
                 thrust_axis_scene=None) -> ControlCommand:
         if self.reference is None:
             raise RuntimeError("Controller has no reference trajectory: call set_reference first")
+        if self.phase == "cutoff":
+            # an engine shut for the free fall stays shut: noise on the altitude must not restart it
+            return ControlCommand(np.zeros(3), False, "cutoff")
         out = control_command(t_s, position_m, velocity_m_per_s, mass_kg, self.reference, self.params,
                               self.vehicle, self.gravity, self.target_m, terminal=self.phase != "track",
                               thrust_axis_scene=thrust_axis_scene)

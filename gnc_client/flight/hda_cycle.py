@@ -20,6 +20,8 @@ from ..client import RemoteError
 
 # Imagers whose HDA frame is gimballed onto the target (the Lidar always is).
 HDA_GIMBALLED_IMAGERS = ("camera",)
+# The scene's [hda] plane_fit names, as the hazard block spells them.
+PLANE_FIT_METHODS = {"lstsq": "ls", "lmeds": "lmeds"}
 
 
 def hda_dither_offsets_rad(range_m: float, fov_rad: float, beams_across: int, map_cell_m: float,
@@ -70,24 +72,30 @@ class HdaCycle:
     """The HDA's sensing and assessment; the flight software acts on the decision it returns.
 
     ``fsw`` is the :class:`gnc_client.flight.software.ReferenceFlightSoftware` it serves (its scene,
-    navigation, vehicle link, models, records and timers).
+    navigation, vehicle link, models, records and timers). ``plane_fit_rng`` draws the LMedS
+    plane fit's samples (``[hda] plane_fit = "lmeds"``; unused with least squares).
     """
 
-    def __init__(self, fsw):
+    def __init__(self, fsw, plane_fit_rng: np.random.Generator | None = None):
         self.fsw = fsw
         s = fsw.scene
         L = s.lander
         self.lander = hda.LanderParams(L.footprint_radius_m, math.radians(L.tipover_slope_deg), L.clearance_m)
-        # Reachability from this lander's divert authority; the ellipse is not shrunk because,
-        # for this vehicle, G-FOLD reaches more than the ballistic ellipse already says (RULES.md).
+        plane_fit = PLANE_FIT_METHODS[s.hda.plane_fit]
+        if plane_fit == "lmeds" and plane_fit_rng is None:
+            raise ValueError("HdaCycle: [hda] plane_fit = 'lmeds' needs plane_fit_rng (a numpy Generator)")
+        self.plane_fit_rng = plane_fit_rng if plane_fit == "lmeds" else None
+        # Reachability from this lander's divert authority, its ellipse scaled by [hda] reach_shrink
+        # (default 1: for this vehicle G-FOLD reaches more than the ballistic ellipse already says, RULES.md).
         g0 = float(np.linalg.norm(fsw.gravity_at(fsw.nominal_target_m)))
         reach = hda.ReachParams.from_lander(0.9 * L.thrust_max_N, L.wet_mass_kg, math.radians(L.pointing_max_deg),
-                                            gravity_m_per_s2=g0, shrink=1.0)
+                                            gravity_m_per_s2=g0, shrink=float(s.hda.reach_shrink))
         retarget = hda.RetargetParams(margin=s.hda.retarget_margin, min_clearance_m=s.hda.min_clearance_m,
                                       nominal_target_xy_m=(float(fsw.nominal_target_m[0]),
                                                            float(fsw.nominal_target_m[1])),
                                       max_divert_m=s.hda.max_divert_m)
-        self.params = hda.HdaParams(reach=reach, retarget=retarget, camera_variance_max=s.hda.camera_variance_max,
+        self.params = hda.HdaParams(plane_fit=plane_fit, reach=reach, retarget=retarget,
+                                    camera_variance_max=s.hda.camera_variance_max,
                                     camera_variance_max_x_median=s.hda.camera_variance_max_x_median,
                                     thermal_variance_max=s.hda.thermal_variance_max,
                                     hazard_margin_m=s.hda.hazard_margin_m)
@@ -124,7 +132,8 @@ class HdaCycle:
                     point_clouds_scene_m=clouds, camera=obs.get("camera"), thermal=obs.get("thermal"),
                     sun_dir_scene=f.sun_direction_scene, plume_sources_m=f.plume_sources_m,
                     exclusion_radius_m=[p.exclusion_radius_m for p in s.plumes] or 25.0, params=self.params,
-                    camera_sunlit=self.camera_sunlit, position_covariance_m2=estimate.position_covariance[:2, :2])
+                    camera_sunlit=self.camera_sunlit, position_covariance_m2=estimate.position_covariance[:2, :2],
+                    rng=self.plane_fit_rng)
         except ValueError as exc:
             f.event("hda", pre_loop=pre_loop, error=str(exc))
             return None

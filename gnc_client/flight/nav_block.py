@@ -66,7 +66,8 @@ class NavigationBlock:
     and gives the Lidar altimeter the prior DEM as its ground height.
     """
 
-    def __init__(self, navigator: TerrainRelativeNavigator, T_body_sensor: dict, sensors: dict):
+    def __init__(self, navigator: TerrainRelativeNavigator, T_body_sensor: dict, sensors: dict,
+                 use_dem_fix: bool = True):
         self.navigator = navigator
         # the navigator's config as built, before a prior map scaled its DEM-fix floors: each map
         # attached scales from this, never from an already scaled config
@@ -85,7 +86,9 @@ class NavigationBlock:
         self.map_fixes = 0
         self.imu_only = False
         self._star_tracker_outage: str | None = None
-        self.use_dem_fix = True
+        # absolute Lidar-to-DEM fixes when a prior map comes ([navigation] dem_fix); off, the DEM
+        # is only the altimeter's ground height
+        self.use_dem_fix = bool(use_dem_fix)
         # the descent sun (ephemeris) and fill light, to relight the orbital map; None: use it as imaged
         self.descent_sun_scene: np.ndarray | None = None
         self.fill_light_fraction = 0.01
@@ -181,7 +184,7 @@ class NavigationBlock:
             sensors["lidar"] = "lidar"
         nav = TerrainRelativeNavigator(state, effective_gravity_fn(gravity), cameras=cameras, lidar=lidar,
                                        config=config)
-        block = cls(nav, T_body_sensor, sensors)
+        block = cls(nav, T_body_sensor, sensors, use_dem_fix=nav_cfg.dem_fix)
         block.imu_only = imu_only
         block.descent_sun_scene = np.asarray(scene.sun_direction_scene, float)
         block.fill_light_fraction = float(scene.illumination.fill_light_fraction)

@@ -154,7 +154,7 @@ class ReferenceFlightSoftware:
         self.nav = NavigationBlock.from_handover(s, float(reset["t_s"]), reset["handover"], self.gravity,
                                                  self.T_body_sensor, self.models)
         self.nav.navigator.dem_rng = subsystem_rng(seed, "navigation.dem_fix")
-        self.hda = HdaCycle(self)
+        self.hda = HdaCycle(self, plane_fit_rng=subsystem_rng(seed, "hda.plane_fit"))
         self.controller = Controller(self.controller_params, self.nominal, self.gravity)
         self.state = FlightState(t_s=float(reset["t_s"]), target_m=self.nominal_target_m.copy(),
                                  mass_estimate_kg=self.nominal.wet_mass_kg, next_hda_t_s=float(reset["t_s"]))

@@ -144,7 +144,7 @@ def test_every_key_carries_a_unit_or_is_dimensionless():
         "enabled", "auto_exposure", "quantum_efficiency", "bits", "supersample", "shadows", "emissivity",
         "mode", "subrays", "return_mode", "dropout_probability", "intervals", "discretization", "detector",
         "max_landmarks", "use_camera", "use_thermal", "use_lidar", "lidar_landmarks", "map_relative", "map_cells",
-        "dem_fix_bootstrap_draws", "anchor_site",
+        "dem_fix_bootstrap_draws", "anchor_site", "dem_fix", "plane_fit", "reach_shrink",
         "retarget_margin", "fissure_contrast", "solar_heating", "scan_dither_max", "camera_variance_max",
         "camera_variance_max_x_median",
         "thermal_variance_max", "plan_thrust_max_fraction", "fill_light_fraction", "mount", "shadow_map_px",

@@ -2,8 +2,12 @@
 flight software.
 
 A scene's ``[sensors.<name>.fault]`` table (:mod:`scenes.schema`) names one fault per sensor and
-the scene-time window ``[start_s, end_s)`` it acts in. The plant asks this module, for every frame
-or star-tracker answer that falls due, what the flight software receives instead:
+the scene-time window ``[start_s, end_s)`` it acts in, or a height: with ``start_altitude_m`` it
+acts from the first tick whose true height above the ground is at or below it (and with
+``end_altitude_m`` it ends at the first tick at or below that), latched, so that a lander that
+climbs again does not get its sensor back. The plant tells :meth:`SensorFaults.tick` its true
+height each tick. The plant asks this module, for every frame or star-tracker answer that falls
+due, what the flight software receives instead:
 
 - ``fail``: nothing: a dropout entry "sensor failed: no output" (a rangefinder that never came
   on, as on the IM-1 lander in 2024).
@@ -46,6 +50,12 @@ def is_active(fault: Any, t_s: float) -> bool:
     """Whether ``fault`` (a scene fault table) acts at scene time ``t_s``: in ``[start_s, end_s)``,
     with the plant's 1 ns tolerance on times summed tick by tick."""
     return fault.mode != "none" and fault.start_s <= t_s + TIME_TOLERANCE_S and t_s + TIME_TOLERANCE_S < fault.end_s
+
+
+def by_altitude(fault: Any) -> bool:
+    """Whether ``fault`` starts or ends at a height (then :meth:`SensorFaults.tick` switches it)."""
+    return fault.mode != "none" and (getattr(fault, "start_altitude_m", None) is not None
+                                     or getattr(fault, "end_altitude_m", None) is not None)
 
 
 def dropout_reason(fault: Any, rng: np.random.Generator) -> str | None:
@@ -142,16 +152,58 @@ class SensorFaults:
         self._held: dict[str, Any] = {}
         self._phase: dict[str, str] = {n: "before" for n in self._faults}
         self._events: list = []
+        # the faults switched by height: their phase moves only in tick(), once per plant tick
+        self._by_altitude = tuple(n for n, f in self._faults.items() if by_altitude(f))
 
     @property
     def any(self) -> bool:
         return bool(self._faults)
+
+    @property
+    def needs_altitude(self) -> bool:
+        """Whether a fault starts or ends at a height: the plant then calls :meth:`tick` each tick."""
+        return bool(self._by_altitude)
+
+    def tick(self, t_s: float, altitude_m: float) -> None:
+        """One plant tick at scene time ``t_s`` and true height ``altitude_m`` above the ground:
+        the height-switched faults start (and end) here, each once. A start by height acts from
+        the first tick at or below ``start_altitude_m``; a start by time as :func:`is_active` says;
+        the end likewise by ``end_altitude_m`` or ``end_s``. A NaN height (off the map) switches nothing."""
+        alt = float(altitude_m)
+        for sensor in self._by_altitude:
+            f = self._faults[sensor]
+            phase = self._phase[sensor]
+            if phase == "before":
+                started = (alt <= f.start_altitude_m if f.start_altitude_m is not None
+                           else f.start_s <= t_s + TIME_TOLERANCE_S)
+                if not started:
+                    continue
+                self._phase[sensor] = phase = "on"
+                self._events.append(self._event("fault", sensor, f, t_s, alt))
+            if phase == "on":
+                ended = (alt <= f.end_altitude_m if f.end_altitude_m is not None
+                         else t_s + TIME_TOLERANCE_S >= f.end_s)
+                if ended:
+                    self._phase[sensor] = "over"
+                    self._events.append(self._event("fault_end", sensor, f, t_s, alt))
+
+    @staticmethod
+    def _event(kind: str, sensor: str, f: Any, t_s: float, altitude_m: float) -> dict:
+        """A height-switched fault's onset or end, with the true height it happened at."""
+        ev = {"t_s": float(t_s), "kind": kind, "sensor": sensor, "mode": f.mode, "altitude_m": float(altitude_m)}
+        if kind == "fault":
+            ev.update({"start_altitude_m": f.start_altitude_m} if f.start_altitude_m is not None
+                      else {"start_s": f.start_s})
+            ev.update({"end_altitude_m": f.end_altitude_m} if f.end_altitude_m is not None else {"end_s": f.end_s})
+        return ev
 
     def _active(self, sensor: str, t_s: float) -> Any:
         """The sensor's fault when it acts at ``t_s`` (None otherwise), logging its onset and end once."""
         fault = self._faults.get(sensor)
         if fault is None:
             return None
+        if sensor in self._by_altitude:
+            return fault if self._phase[sensor] == "on" else None
         on = is_active(fault, t_s)
         phase = self._phase[sensor]
         if on and phase == "before":

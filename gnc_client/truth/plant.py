@@ -14,8 +14,9 @@ frames that fall due at the tick's end. The touchdown (true height above the gro
 step early and the run.
 
 Sensor faults (the scene's ``[sensors.<name>.fault]``, :mod:`.faults`) act between the sensors
-and the flight software: a frame lost, repeated, biased or blinded. Their onsets are plant events
-(kind "fault") for the run's records.
+and the flight software: a frame lost, repeated, biased or blinded, from a scene time or from the
+first tick at or below a true height. Their onsets are plant events (kind "fault") for the run's
+records.
 
 The attitude control system is the plant's: the command gives a target attitude (or a body
 rate), and the ACS slews the true attitude to it within the vehicle's rate and acceleration
@@ -206,6 +207,8 @@ class Plant:
         if self.truth_log is not None:
             self.truth_log.start()
             self.truth_log.append(truth_row(self._truth, self.true_altitude_m()))
+        if self.faults.needs_altitude:      # a fault by height may act from the gate on
+            self.faults.tick(self._truth.t_s, self.true_altitude_m())
         handover = handover_estimate(self._truth, s.initial_state, subsystem_rng(self.seed, "navigation.init"))
         frames = self._frames_due(force=True)
         return {"t_s": self._truth.t_s, "seed": self.seed, "handover": handover, "frames": frames,
@@ -247,6 +250,8 @@ class Plant:
             self._add_wall("truth", t1 - t0)
             self._add_wall("imu", time.perf_counter() - t1)
             t = self._truth.t_s
+            if self.faults.needs_altitude:  # faults by height switch at the tick's true height
+                self.faults.tick(t, self.true_altitude_m())
             if self.star_tracker is not None and self.star_tracker.due(t):
                 st = self.star_tracker.sample(t, self._truth.attitude_wxyz, self.sun_direction_scene)
                 stars.append(self.faults.star_sample(st.t_s, st.attitude_wxyz, st.reason))

@@ -244,3 +244,67 @@ def test_the_vehicle_socket_does_not_tell_the_flight_software_about_a_fault(sens
     assert all(e["kind"] not in ("fault", "fault_end") for m in steps for e in m.events)
     assert [e["kind"] for e in session.truth_events] == ["fault"]
     assert any(d["sensor"] == "lidar" and d["dropout"] == FAILED_REASON for m in steps for d in m.dropouts)
+
+
+def fly_ticks(address, scene, seed=5, ticks=60):
+    """A reset and ``ticks`` plant ticks on a low thrust (the lander sinks about 5 m/s); (frames,
+    stars, events, [(t_s, true height)] from the reset on)."""
+    link = SensorLink(address, run_seed=seed)
+    try:
+        plant = Plant(scene, link)
+        r = plant.reset(seed)
+        q = tuple(r["handover"]["attitude_wxyz"])
+        heights = [(r["t_s"], plant.true_altitude_m())]
+        frames, stars, events = list(r["frames"]), [], []
+        for _ in range(ticks):
+            m = plant.step(ActuatorCommand(150.0, q), scene.simulation.dt_s)
+            frames += m.frames
+            stars += m.star_tracker
+            events += m.events
+            heights.append((m.t_s, plant.true_altitude_m()))
+        return frames, stars, events, heights
+    finally:
+        link.close()
+
+
+def test_a_fault_by_height_starts_at_the_first_tick_at_or_below_it(sensor_server):
+    """test_small starts about 300 m up and sinks: the Lidar fails from the first tick at or below
+    a height a few metres down, whenever that falls; frames before it are served as usual."""
+    _, _, _, clean_heights = fly_ticks(sensor_server, small(), ticks=1)
+    start_m = clean_heights[0][1] - 12.0           # crossed after a couple of seconds of sinking
+    frames, _, events, heights = fly_ticks(sensor_server, faulted(lidar={"mode": "fail", "start_altitude_m": start_m}))
+    first = next(k for k, (_, h) in enumerate(heights) if h <= start_m)
+    assert first > 5, heights[:10]                  # crossed in flight, not at the reset
+    t_on, h_on = heights[first]
+    assert heights[first - 1][1] > start_m >= h_on
+    onsets = fault_events(events)
+    assert len(onsets) == 1
+    ev = onsets[0]
+    assert (ev["kind"], ev["sensor"], ev["mode"], ev["start_altitude_m"]) == ("fault", "lidar", "fail", start_m)
+    assert ev["t_s"] == pytest.approx(t_on) and ev["altitude_m"] == pytest.approx(h_on)
+    lidar = of(frames, "lidar")
+    before = [(f, why) for f, why, t in lidar if t < t_on - 1e-9]
+    after = [(f, why) for f, why, t in lidar if t >= t_on - 1e-9]
+    assert before and all(f is not None and why is None for f, why in before)
+    assert after and all(f is None and why == FAILED_REASON for f, why in after)
+    # the other sensors fly on untouched
+    assert all(f is not None for f, _, _ in of(frames, "camera"))
+
+
+def test_a_fault_by_height_ends_by_height_and_holds_from_the_gate_when_started_below(sensor_server):
+    _, _, _, clean_heights = fly_ticks(sensor_server, small(), ticks=1)
+    h0 = clean_heights[0][1]
+    # started above the gate's height: the camera is black from the reset on, until 10 m lower
+    scene = faulted(camera={"mode": "blind", "blind_level": "black", "start_altitude_m": h0 + 100.0,
+                            "end_altitude_m": h0 - 10.0})
+    frames, _, events, heights = fly_ticks(sensor_server, scene)
+    t_end = next(t for t, h in heights if h <= h0 - 10.0)
+    cam = of(frames, "camera")
+    dark = [f.image for f, _, t in cam if t < t_end - 1e-9]
+    lit = [f.image for f, _, t in cam if t >= t_end - 1e-9]
+    assert dark and all(img.mean() < 1.0 for img in dark)
+    assert lit and all(img.mean() > 5.0 and img.std() > 5 for img in lit)
+    assert [(e["kind"], e["t_s"]) for e in fault_events(events)] == [("fault", 0.0), ("fault_end", pytest.approx(t_end))]
+    # and the same faults fly bit for bit again
+    again = fly_ticks(sensor_server, scene)
+    assert digest(again[:3]) == digest((frames, [], events))

@@ -149,6 +149,49 @@ def test_cutoff_altitude_shuts_the_engine():
     assert abs(np.linalg.norm(s.velocity_m_per_s) - math.sqrt(0.75**2 + 2 * G_ENC * 2.0)) < 0.02
 
 
+def test_the_scene_cutoff_shuts_the_engine_at_the_terminal_gate_and_keeps_it_shut():
+    """[guidance] cutoff_altitude_m = terminal_gate_altitude_m: the paper's TG cut-off. The engine
+    is off from the first command at or below the gate, stays off when the estimate jumps back
+    above it, and the lander falls freely: touchdown at sqrt(v^2 + 2 g h)."""
+    import warnings
+
+    from scenes.schema import load_scene
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        scene = load_scene(REPO / "scenes/test_small.toml")
+    assert ControllerParams.from_scene(scene).cutoff_altitude_m == 0.0      # powered to the ground
+    gate_m = 10.0
+    scene = dataclasses.replace(scene, guidance=dataclasses.replace(
+        scene.guidance, terminal_gate_altitude_m=gate_m, cutoff_altitude_m=gate_m))
+    params = ControllerParams.from_scene(scene)
+    assert params.cutoff_altitude_m == params.terminal_gate_altitude_m == gate_m
+    target = np.zeros(3)
+    ref = straight_line_reference([0.0, 0.0, 100.0], [0.0, 0.0, gate_m], tf_s=60.0, v0_m_per_s=2.0, n=120)
+    flat = GravityModel.flat(G_ENC)
+    ctl = Controller(params, VEHICLE, flat, ref, target)
+    p0, v0, m0 = ref.position_m[0], ref.velocity_m_per_s[0], float(ref.mass_kg[0])
+    c0 = control_command(0.0, p0, v0, m0, ref, params, VEHICLE, flat, target)
+    q0 = attitude_from_axis_and_heading(c0.thrust_scene_N, VEHICLE.heading_scene)
+    s = TruthState(0.0, p0, v0, q0, np.zeros(3), m0, float(np.linalg.norm(c0.thrust_scene_N)))
+    dyn = TruthDynamics(DynamicsParams(VEHICLE, flat), s)
+    cut = None
+    while s.position_m[2] > 0.0 and s.t_s < 200.0:
+        # after the cut the estimate is thrown 3 m up: a latched cut-off does not relight
+        seen_m = s.position_m + (np.array([0.0, 0.0, 3.0]) if cut is not None else 0.0)
+        c = ctl.command(s.t_s, seen_m, s.velocity_m_per_s, s.mass_kg)
+        if cut is None and not c.engine_on:
+            cut = (s.position_m.copy(), s.velocity_m_per_s.copy())
+        if cut is not None:
+            assert not c.engine_on and c.phase == "cutoff" and not np.any(c.thrust_scene_N)
+        else:
+            assert s.position_m[2] > gate_m
+        s = dyn.step(c, 0.05)
+    assert cut is not None and gate_m - 0.2 < cut[0][2] <= gate_m
+    expected = math.sqrt(float(cut[1] @ cut[1]) + 2.0 * G_ENC * cut[0][2])
+    assert abs(np.linalg.norm(s.velocity_m_per_s) - expected) < 0.03
+
+
 def _cone_edge(T, cone_deg):
     h = T[:2] / np.linalg.norm(T[:2])
     c = math.radians(cone_deg)

@@ -69,7 +69,7 @@ class LanderParams:
 
 @dataclass(frozen=True)
 class HdaParams:
-    plane_fit: str = "ls"                     # "ls" (fast, the loop) or "lmeds" (robust, slow)
+    plane_fit: str = "ls"                     # "ls" (fast) or "lmeds" (robust, slow): [hda] plane_fit
     lmeds_p_success: float = 0.99
     lmeds_inlier_frac: float = 0.5
     roughness: str = "max_abs"                # LMedS roughness: "max_abs" or "max_positive"

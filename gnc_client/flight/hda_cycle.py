@@ -71,14 +71,14 @@ def gimbal_onto_target(T_body_mount: np.ndarray, target_m, estimate):
 class HdaCycle:
     """The HDA's sensing and assessment; the flight software acts on the decision it returns.
 
-    ``fsw`` is the :class:`gnc_client.flight.software.ReferenceFlightSoftware` it serves (its scene,
+    ``fsw`` is the :class:`gnc_client.flight.software.ReferenceFlightSoftware` it serves (its config,
     navigation, vehicle link, models, records and timers). ``plane_fit_rng`` draws the LMedS
     plane fit's samples (``[hda] plane_fit = "lmeds"``; unused with least squares).
     """
 
     def __init__(self, fsw, plane_fit_rng: np.random.Generator | None = None):
         self.fsw = fsw
-        s = fsw.scene
+        s = fsw.config
         L = s.lander
         self.lander = hda.LanderParams(L.footprint_radius_m, math.radians(L.tipover_slope_deg), L.clearance_m)
         plane_fit = PLANE_FIT_METHODS[s.hda.plane_fit]
@@ -108,7 +108,7 @@ class HdaCycle:
     def assess(self, estimate, target_m, pre_loop: bool):
         """Sense and assess; returns ``(maps, decision)`` or None when the assessment failed."""
         f = self.fsw
-        s = f.scene
+        s = f.config
         alt = f.altitude_estimate_m()
         self.scan(estimate, target_m)
         # Only recent clouds: older ones were placed with an older estimate, and the drift
@@ -161,7 +161,7 @@ class HdaCycle:
         """One Lidar mosaic with the sensor gimballed onto the target (like ALHAT's HDS); HDA uses
         these scans, navigation does not."""
         f = self.fsw
-        lid = f.scene.sensors.lidar
+        lid = f.config.sensors.lidar
         if not lid.enabled:
             return
         aim = gimbal_onto_target(f.T_body_sensor["lidar"], target_m, estimate)
@@ -171,7 +171,7 @@ class HdaCycle:
         T_scene_est_body = self.T_scene_estimated_body(estimate, "lidar")
         clouds = []
         offsets_rad = hda_dither_offsets_rad(rng, math.radians(lid.fov_deg), max(lid.width_px, lid.height_px),
-                                             f.scene.hda.map_cell_m, f.scene.hda.scan_dither_max)
+                                             f.config.hda.map_cell_m, f.config.hda.scan_dither_max)
         for offset_rad in offsets_rad:
             # a sub-beam offset of the gimbal (ALHAT's HDS mosaics its flash-Lidar frames the same way)
             T_body_gimbal = T_body_aimed.copy()
@@ -189,7 +189,7 @@ class HdaCycle:
         f = self.fsw
         obs = {}
         for name in sensors:
-            if not getattr(f.scene.sensors, name).enabled or name not in f.models:
+            if not getattr(f.config.sensors, name).enabled or name not in f.models:
                 continue
             aim = gimbal_onto_target(f.T_body_sensor[name], target_m, estimate)
             if aim is None:
@@ -215,7 +215,7 @@ class HdaCycle:
     def grid(self) -> hda.GridSpec:
         # Centred on the nominal target, not the current one: candidates lie within max_divert_m
         # of it, and a map that followed each retarget let the choice walk away cycle by cycle.
-        s = self.fsw.scene
+        s = self.fsw.config
         return hda.GridSpec.centred(self.fsw.nominal_target_m[:2], s.hda.map_cell_m, (s.hda.map_cells, s.hda.map_cells))
 
     def sunlit_cells(self, prior) -> np.ndarray | None:
@@ -226,7 +226,7 @@ class HdaCycle:
         """
         f = self.fsw
         cam = f.models.get("camera")
-        if cam is None or not f.scene.sensors.camera.enabled:
+        if cam is None or not f.config.sensors.camera.enabled:
             return None
         if float(cam.get("illuminator_W", 0.0) or 0.0) > 0.0:
             f.event("hda_illumination", reason="camera has its own illuminator: cells not limited to sunlit ground")

@@ -16,7 +16,7 @@ from scenes.frames import pose_to_transform, quat_to_matrix
 from scenes.schema import Scene
 
 from ..dynamics import GravityModel, TruthState, non_thrust_acceleration_m_per_s2
-from ..imu import ImuParams
+from .config import FlightConfig
 from .navigation import ekf_slam as E
 from .navigation import features as FT
 from .navigation import models as M
@@ -67,7 +67,8 @@ class NavigationBlock:
     """
 
     def __init__(self, navigator: TerrainRelativeNavigator, T_body_sensor: dict, sensors: dict,
-                 use_dem_fix: bool = True):
+                 use_dem_fix: bool = True, imu_only: bool = False, descent_sun_scene=None,
+                 fill_light_fraction: float = 0.01):
         self.navigator = navigator
         # the navigator's config as built, before a prior map scaled its DEM-fix floors: each map
         # attached scales from this, never from an already scaled config
@@ -84,14 +85,14 @@ class NavigationBlock:
         self.map_fix_inflation = 1.0
         self._last_map_fix_t_s = -math.inf
         self.map_fixes = 0
-        self.imu_only = False
+        self.imu_only = bool(imu_only)
         self._star_tracker_outage: str | None = None
         # absolute Lidar-to-DEM fixes when a prior map comes ([navigation] dem_fix); off, the DEM
         # is only the altimeter's ground height
         self.use_dem_fix = bool(use_dem_fix)
         # the descent sun (ephemeris) and fill light, to relight the orbital map; None: use it as imaged
-        self.descent_sun_scene: np.ndarray | None = None
-        self.fill_light_fraction = 0.01
+        self.descent_sun_scene = None if descent_sun_scene is None else np.asarray(descent_sun_scene, float)
+        self.fill_light_fraction = float(fill_light_fraction)
 
     def update_counts(self) -> dict[str, dict[str, int]]:
         """Accepted / gate-rejected observations by source (TerrainRelativeNavigator.update_counts)."""
@@ -129,27 +130,29 @@ class NavigationBlock:
 
     @classmethod
     def create(cls, scene: Scene, truth: TruthState, gravity: GravityModel, T_body_sensor: dict, models: dict,
-               rng: np.random.Generator) -> "NavigationBlock":
+               rng: np.random.Generator, dem_rng: np.random.Generator | None = None) -> "NavigationBlock":
         """From a truth state dispersed by the scene's ``navigation_*_sigma`` (offline tools and tests;
         a flight takes the plant's handover, :meth:`from_handover`)."""
         from ..dynamics import handover_estimate
 
         handover = handover_estimate(truth, scene.initial_state, rng)
-        return cls.from_handover(scene, truth.t_s, handover, gravity, T_body_sensor, models)
+        return cls.from_handover(FlightConfig.assemble(scene), truth.t_s, handover, gravity, T_body_sensor, models,
+                                 dem_rng=dem_rng)
 
     @classmethod
-    def from_handover(cls, scene: Scene, t_s: float, handover: dict, gravity: GravityModel, T_body_sensor: dict,
-                      models: dict) -> "NavigationBlock":
+    def from_handover(cls, flight: FlightConfig, t_s: float, handover: dict, gravity: GravityModel,
+                      T_body_sensor: dict, models: dict, dem_rng: np.random.Generator | None = None) -> "NavigationBlock":
         """From the estimate handed over at the approach gate (the vehicle socket's reset reply:
-        position, velocity, attitude and their sigmas), the scene's navigation settings and the
-        sensors' models (intrinsics as the server announced them)."""
-        nav_cfg = scene.navigation
+        position, velocity, attitude and their sigmas), the flight software's navigation settings
+        and the sensors' models (intrinsics as the server announced them); ``dem_rng``: the run's
+        generator for the DEM fixes' bootstrap."""
+        nav_cfg = flight.navigation
         p0 = np.asarray(handover["position_m"], float)
         v0 = np.asarray(handover["velocity_m_per_s"], float)
         q0 = np.asarray(handover["attitude_wxyz"], float)
         sp, sv = float(handover["position_sigma_m"]), float(handover["velocity_sigma_m_per_s"])
         sa = float(handover["attitude_sigma_rad"])
-        imu = ImuParams.from_scene(scene.sensors.imu)
+        imu = flight.imu
         state = E.initial_state(
             t_s, p0, v0, q0, sigma_position_m=max(sp, 0.1), sigma_velocity_m_per_s=max(sv, 0.01),
             sigma_attitude_rad=sa, sigma_accel_bias_m_per_s2=max(imu.accel_bias_sigma_m_per_s2, 1e-6),
@@ -168,27 +171,24 @@ class NavigationBlock:
         cameras = []
         sensors = {}
         imu_only = nav_cfg.mode == "imu_only"
-        if not imu_only and nav_cfg.use_camera and scene.sensors.camera.enabled and "camera" in models:
+        if not imu_only and nav_cfg.use_camera and flight.sensors.camera.enabled and "camera" in models:
             cameras.append(CameraMount("camera", "optical", T_body_sensor["camera"], _intrinsics(models["camera"]),
                                        sigma_px=nav_cfg.pixel_sigma_px, features=features))
             sensors["camera"] = "camera"
-        if not imu_only and nav_cfg.use_thermal and scene.sensors.thermal.enabled and "thermal" in models:
+        if not imu_only and nav_cfg.use_thermal and flight.sensors.thermal.enabled and "thermal" in models:
             cameras.append(CameraMount("thermal", "thermal", T_body_sensor["thermal"], _intrinsics(models["thermal"]),
                                        sigma_px=max(nav_cfg.pixel_sigma_px, 1.0), features=features))
             sensors["thermal"] = "thermal"
         lidar = None
-        if not imu_only and nav_cfg.use_lidar and scene.sensors.lidar.enabled and "lidar" in models:
-            L = scene.sensors.lidar
+        if not imu_only and nav_cfg.use_lidar and flight.sensors.lidar.enabled and "lidar" in models:
+            L = flight.sensors.lidar
             lidar = LidarMount("lidar", T_body_sensor["lidar"], math.radians(L.fov_deg), (L.height_px, L.width_px),
                                sigma_range_m=max(L.range_sigma_m, 0.01), features=features)
             sensors["lidar"] = "lidar"
         nav = TerrainRelativeNavigator(state, effective_gravity_fn(gravity), cameras=cameras, lidar=lidar,
-                                       config=config)
-        block = cls(nav, T_body_sensor, sensors, use_dem_fix=nav_cfg.dem_fix)
-        block.imu_only = imu_only
-        block.descent_sun_scene = np.asarray(scene.sun_direction_scene, float)
-        block.fill_light_fraction = float(scene.illumination.fill_light_fraction)
-        return block
+                                       config=config, dem_rng=dem_rng)
+        return cls(nav, T_body_sensor, sensors, use_dem_fix=nav_cfg.dem_fix, imu_only=imu_only,
+                   descent_sun_scene=flight.sun_direction_scene, fill_light_fraction=flight.fill_light_fraction)
 
     # -- inputs --------------------------------------------------------------------------
     def imu(self, t_s: float, specific_force_body_m_per_s2, angular_rate_body_rad_per_s) -> None:

@@ -22,18 +22,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scenes.frames import transform_points
-from scenes.schema import Scene
 from scenes.seeding import subsystem_rng
 
 from ..attitude import attitude_from_axis_and_heading
 from ..client import RemoteError
-from .control import Controller, ControllerParams, ReferenceTrajectory, terminal_gate_point_m
+from .config import FlightConfig
+from .control import Controller, ReferenceTrajectory, terminal_gate_point_m
 from ..dynamics import GravityModel, ThrustCommand, gravitational_acceleration_m_per_s2, nominal_vehicle
 from .guidance import GfoldPlanner
 from .guidance.to_gate import problem_to_gate
 from .nav_block import NavigationBlock
 from .navigation.sensor_health import SensorExpectation, SensorHealthMonitor
-from ..star_tracker import StarTrackerParams
 from .hda_cycle import HdaCycle
 
 SENSORS = ("camera", "thermal", "lidar")
@@ -106,8 +105,8 @@ class ReferenceFlightSoftware:
     """The project's GN&C on one vehicle link. ``start(reset)``, then per tick ``command()`` and
     ``update(measurements)``; ``failure_reason`` set means it gave up (lost navigation)."""
 
-    def __init__(self, scene: Scene, vehicle, sink=None):
-        self.scene = s = scene
+    def __init__(self, config: FlightConfig, vehicle, sink=None):
+        self.config = s = config
         self.vehicle = vehicle
         self.sink = sink if sink is not None else NullSink()
         model = vehicle.model
@@ -117,11 +116,11 @@ class ReferenceFlightSoftware:
         self.terrain_extent_m = np.asarray(model["terrain_extent_m"], float)
         self.plume_sources_m = np.asarray(model["plume_sources_m"] or np.zeros((0, 3)), float).reshape(-1, 3)
         self.sun_direction_scene = np.asarray(model["sun_direction_scene"], float)
-        self.dt_s = float(s.simulation.dt_s)
+        self.dt_s = s.dt_s
         self.gravity = GravityModel.from_site(s.site_frame)
-        self.controller_params = ControllerParams.from_scene(s)
+        self.controller_params = s.controller
         self.planner = GfoldPlanner()
-        self.star_tracker_params = StarTrackerParams.from_scene(s.sensors.star_tracker)
+        self.star_tracker_params = s.star_tracker
         self.block_wall_s: dict[str, float] = {}
         self.state: FlightState | None = None
         self.nav: NavigationBlock | None = None
@@ -145,15 +144,15 @@ class ReferenceFlightSoftware:
     def start(self, reset: dict) -> None:
         """Take over at the approach gate from the plant's reset reply (decoded): the handover
         estimate, the nominal target and the first frames; then the pre-loop HDA and the first plan."""
-        s = self.scene
+        s = self.config
         seed = int(reset["seed"])
         self.nominal_target_m = np.asarray(reset["nominal_target_m"], float)
-        approach = self.nominal_target_m[:2] - np.asarray(s.initial_state.position_m[:2], float)
+        approach = self.nominal_target_m[:2] - np.asarray(s.approach_gate_m[:2], float)
         heading = (approach[0], approach[1], 0.0) if np.linalg.norm(approach) > 1.0 else (1.0, 0.0, 0.0)
         self.nominal = nominal_vehicle(s.lander, heading)   # the vehicle the software believes
         self.nav = NavigationBlock.from_handover(s, float(reset["t_s"]), reset["handover"], self.gravity,
-                                                 self.T_body_sensor, self.models)
-        self.nav.navigator.dem_rng = subsystem_rng(seed, "navigation.dem_fix")
+                                                 self.T_body_sensor, self.models,
+                                                 dem_rng=subsystem_rng(seed, "navigation.dem_fix"))
         self.hda = HdaCycle(self, plane_fit_rng=subsystem_rng(seed, "hda.plane_fit"))
         self.controller = Controller(self.controller_params, self.nominal, self.gravity)
         self.state = FlightState(t_s=float(reset["t_s"]), target_m=self.nominal_target_m.copy(),
@@ -170,7 +169,7 @@ class ReferenceFlightSoftware:
 
     def _health_expectations(self) -> dict:
         """What each enabled sensor should deliver, for the health monitor (rates, full scale, reach)."""
-        s = self.scene
+        s = self.config
         out = {}
         for name in SENSORS:
             sec = getattr(s.sensors, name)
@@ -192,11 +191,10 @@ class ReferenceFlightSoftware:
 
     def _load_prior_map(self):
         """The orbital reconnaissance map of the approach, if navigation uses it; or None."""
-        nav = self.scene.navigation
+        nav = self.config.navigation
         if not nav.map_relative:
             return None
-        ini = self.scene.initial_state
-        span = float(np.max(np.abs(np.asarray(ini.position_m[:2]) - self.nominal_target_m[:2])))
+        span = float(np.max(np.abs(np.asarray(self.config.approach_gate_m[:2]) - self.nominal_target_m[:2])))
         spacing = nav.orbital_map_spacing_m
         # The camera looks ahead and down from high gate: cover well beyond the ground track (up to
         # 2048 posts: a 2 m product still reaches the approach gate 1.2 km out)
@@ -254,7 +252,7 @@ class ReferenceFlightSoftware:
     def update(self, meas) -> None:
         """The measurements of the tick just flown (:class:`gnc_client.vehicle_client.Measurements`)."""
         st = self.state
-        s = self.scene
+        s = self.config
         dt = meas.t_s - st.t_s
         st.t_s = float(meas.t_s)
         cmd = self.actuator_command(st.thrust_command)
@@ -354,7 +352,7 @@ class ReferenceFlightSoftware:
     def _plan(self, reason: str) -> bool:
         """G-FOLD from the navigation estimate to the terminal gate above the target."""
         st = self.state
-        s = self.scene
+        s = self.config
         est = self.nav.estimate()
         gate = terminal_gate_point_m(st.target_m, self.controller_params)
         problem = problem_to_gate(est.position_m, est.velocity_m_per_s, st.mass_estimate_kg, gate,
@@ -391,7 +389,7 @@ class ReferenceFlightSoftware:
     # ------------------------------------------------------------------ hazard avoidance
     def _run_hda(self, pre_loop: bool = False) -> None:
         st = self.state
-        s = self.scene
+        s = self.config
         alt = self.altitude_estimate_m()
         if not pre_loop and not (s.hda.stop_altitude_m <= alt <= s.hda.start_altitude_m):
             return
@@ -419,9 +417,9 @@ class ReferenceFlightSoftware:
         it relative to the terrain (``[hda] anchor_site``)."""
         st = self.state
         st.site_choice = (st.t_s, st.target_m[:2].copy(), self.nav.estimate().position_m[:2].copy())
-        if not self.scene.hda.anchor_site:
+        if not self.config.hda.anchor_site:
             return
-        self.nav.anchor_site(st.t_s, st.target_m, placement_sigma_m=self.scene.hda.map_cell_m / math.sqrt(12.0))
+        self.nav.anchor_site(st.t_s, st.target_m, placement_sigma_m=self.config.hda.map_cell_m / math.sqrt(12.0))
         rel = self.nav.site_relative_covariance()
         self.event("site_anchor", site_m=st.target_m, reason=reason,
                    relative_sigma_xy_m=np.sqrt(np.clip(np.diag(rel)[:2], 0, None)))

@@ -22,6 +22,7 @@ import numpy as np
 
 from scenes.schema import Scene
 
+from ..flight.config import FlightConfig
 from ..flight.software import BlockTimer, ReferenceFlightSoftware
 from ..truth.score import verdict
 from .records import FlightSink, chosen_ground_xy_m, estimate_row, trajectory_row
@@ -51,6 +52,7 @@ class LandingRun:
         # its steps are timed whole, as "plant (socket)"
         self.plant_blocks = plant_blocks
         self.dt_s = float(scene.simulation.dt_s)
+        self.flight_config = FlightConfig.assemble(scene)    # the flight software's parameter sets, once
         self.fsw: ReferenceFlightSoftware | None = None
         self.done = False
         self.landed = False
@@ -69,7 +71,7 @@ class LandingRun:
             reply = self.vehicle.reset(self.scene.seed if seed is None else int(seed))
         self.seed = int(reply["seed"])
         self.truth.reset()
-        self.fsw = ReferenceFlightSoftware(self.scene, self.vehicle, FlightSink(self.recorder, self.truth_client))
+        self.fsw = ReferenceFlightSoftware(self.flight_config, self.vehicle, FlightSink(self.recorder, self.truth_client))
         self.fsw.start(reply)
         self.truth.new_rows()                    # the reset's row: no estimate row beside it
         self.done = self.landed = False

@@ -66,7 +66,7 @@ class TerrainRelativeNavigator(LidarInputs):
     def __init__(self, state: E.NavState, gravity: E.GravityFn, cameras: list[CameraMount] = (),
                  lidar: LidarMount | None = None, config: NavigatorConfig = NavigatorConfig(),
                  terrain_height_fn: Callable[[float, float], float] | None = None,
-                 terrain_height_sigma_m: float = 2.0):
+                 terrain_height_sigma_m: float = 2.0, dem_rng: np.random.Generator | None = None):
         self._state = state
         self._imu_buffer: list = []     # IMU steps not yet applied to the covariance
         self._buffer_dt = 0.0
@@ -90,9 +90,9 @@ class TerrainRelativeNavigator(LidarInputs):
         self._lidar_prev: dict | None = None      # last Lidar frame: points, scene pose, t_s
         self._lidar_track_points: dict[int, np.ndarray] = {}   # Lidar track id -> last sighting (scene)
         self.dem = None                            # dem_match.DemGrid: Lidar-to-DEM fixes when set
-        # draws the DEM error for the fixes' bootstrap; the loop sets its own seeded subsystem
-        # generator, this default keeps a bare navigator deterministic too
-        self.dem_rng: np.random.Generator = np.random.default_rng(0)
+        # draws the DEM error for the fixes' bootstrap: the run's seeded subsystem generator; the
+        # default keeps a bare navigator deterministic too
+        self.dem_rng: np.random.Generator = dem_rng if dem_rng is not None else np.random.default_rng(0)
         self._last_dem_fix_t_s = -np.inf
         self._dem_bias_t_s = -np.inf
         self._dem_rejects = 0

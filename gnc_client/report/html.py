@@ -10,11 +10,15 @@ from typing import Any
 from ..recorder import SUMMARY_KEYS
 
 #: Event kinds always listed in full; others (HDA cycles, navigation chatter) are capped.
-KEY_EVENTS = ("phase", "plan", "retarget", "site_anchor", "dropout", "recovered", "failure", "warning", "deadline_miss")
+KEY_EVENTS = ("phase", "plan", "retarget", "site_anchor", "dropout", "recovered", "failure", "warning", "deadline_miss",
+              "fault", "fault_end", "sensor_fault", "sensor_recovered")
+#: Kinds of the sensor-fault section: what the plant injected, what the flight software found.
+FAULT_EVENTS = {"fault": "injected (truth)", "fault_end": "injection ended (truth)",
+                "sensor_fault": "detected by the flight software", "sensor_recovered": "recovered (flight software)"}
 MAX_OTHER_EVENTS = 300
 MAX_KEY_EVENTS = 2000      # a sensor flapping for a whole run should not make a 10 MB page
 _KIND_CLASS = {"phase": "ev-phase", "plan": "ev-plan", "retarget": "ev-retarget", "site_anchor": "ev-retarget",
-               "dropout": "ev-dropout",
+               "dropout": "ev-dropout", "fault": "ev-failure", "sensor_fault": "ev-dropout",
                "recovered": "ev-plan", "failure": "ev-failure", "warning": "ev-dropout", "deadline_miss": "ev-dropout",
                "hda": "ev-hda"}
 
@@ -169,6 +173,25 @@ def _figure(f: FigureEntry) -> str:
             f"<figcaption><b>{esc(f.title)}.</b> {esc(f.caption)}</figcaption></figure>")
 
 
+def _fault_table(events: list[dict]) -> str:
+    rows = []
+    for ev in events:
+        kind = ev.get("kind")
+        if kind not in FAULT_EVENTS:
+            continue
+        what = f"{ev.get('sensor', '?')}: {ev.get('mode', '')}"
+        if ev.get("reason"):
+            what += f" ({ev['reason']})"
+        if ev.get("altitude_m") is not None:
+            what += f", {fmt_value(ev['altitude_m'])} m up"
+        rows.append((fmt_value(ev.get("t_s")), FAULT_EVENTS[kind], what))
+    if not rows:
+        return ""
+    head = "<tr><th>t (s)</th><th>source</th><th>sensor and mode</th></tr>"
+    cells = "".join(f"<tr><td>{esc(a)}</td><td>{esc(b)}</td><td>{esc(c)}</td></tr>" for a, b, c in rows)
+    return f"<h2>Sensor faults</h2><table>{head}{cells}</table>"
+
+
 def render(*, title: str, outcome: str, outcome_text: str, notes: list[str], criteria: list[Criterion],
            summary: dict | None, scene_rows: list[tuple[str, str]], figures: list[FigureEntry],
            media: dict, events: list[dict]) -> str:
@@ -185,6 +208,9 @@ def render(*, title: str, outcome: str, outcome_text: str, notes: list[str], cri
     body.append("<h2>Success criteria</h2>")
     body.append(_criteria_table(criteria) if criteria else
                 '<div class="missing">No summary.json: the success criteria cannot be checked.</div>')
+    faults = _fault_table(events)
+    if faults:
+        body.append(faults)
     body.append("<h2>Summary</h2>")
     body.append(_summary_table(summary) if summary else '<div class="missing">No summary.json.</div>')
     body.append("<h2>Scene, seed and versions</h2>")

@@ -404,3 +404,21 @@ def test_empty_directory(tmp_path):
     text = page.read_text(encoding="utf-8")
     assert "trajectory.csv: missing" in text and "events.jsonl: missing" in text
     assert "<img" not in text
+
+
+def test_sensor_faults_get_their_own_section(tmp_path):
+    """What the plant injected and what the flight software detected stand side by side on the page."""
+    import json as _json
+
+    run = make_run(tmp_path / "faults", rows=40, cycles=0, video_frames=0, lidar=False)
+    with open(run / "events.jsonl", "a", encoding="utf-8") as f:
+        for ev in ({"t_s": 0.0, "kind": "fault", "sensor": "lidar", "mode": "fail", "start_s": 0.0},
+                   {"t_s": 3.1, "kind": "sensor_fault", "sensor": "lidar", "mode": "failed",
+                    "reason": "no frame for 3.1 s"}):
+            f.write(_json.dumps(ev) + "\n")
+    text = write_report(run).read_text(encoding="utf-8")
+    section = text[text.index("<h2>Sensor faults</h2>"):text.index("<h2>Summary</h2>")]
+    assert "injected (truth)" in section and "lidar: fail" in section
+    assert "detected by the flight software" in section and "no frame for 3.1 s" in section
+    clean = make_run(tmp_path / "clean", rows=40, cycles=0, video_frames=0, lidar=False)
+    assert "Sensor faults" not in write_report(clean).read_text(encoding="utf-8")

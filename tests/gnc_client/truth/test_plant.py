@@ -13,34 +13,21 @@ import numpy as np
 import pytest
 
 from gnc_client.dynamics import VehicleParams
-from gnc_client.embedded_server import ServerAddress, free_port_block
 from gnc_client.truth.plant import ActuatorCommand, Plant, PlantError
 from gnc_client.truth.plant_server import PlantSession
 from gnc_client.truth.sensor_link import SensorLink
 from gnc_client.truth.vehicle import draw_vehicle, is_dispersed, nominal_vehicle
 from gnc_client.vehicle_client import InProcessVehicle, VehicleClient
-from scenes.schema import SCENES_DIR, load_scene, parse_scene
-from sensor_server.app import build_backends
-from sensor_server.daemon import start_in_thread
+from scenes.schema import SCENES_DIR, parse_scene
 
 ROOT = Path(__file__).resolve().parents[3]
+from .conftest import small_scene  # noqa: E402
+
 SCENE = SCENES_DIR / "test_small.toml"
 
 
 def small():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return load_scene(SCENE)
-
-
-@pytest.fixture(scope="module")
-def sensor_server():
-    base = free_port_block()
-    daemon = start_in_thread(build_backends(small()), base_port=base)
-    try:
-        yield ServerAddress.from_base(f"127.0.0.1:{base}")
-    finally:
-        daemon.stop()
+    return small_scene()
 
 
 def session(address, scene=None):

@@ -6,37 +6,23 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import warnings
 
 import numpy as np
 import pytest
 
-from gnc_client.embedded_server import ServerAddress, free_port_block
 from gnc_client.truth.faults import DROPOUT_REASON, FAILED_REASON
 from gnc_client.truth.plant import ActuatorCommand, Plant, PlantError
 from gnc_client.truth.sensor_link import SensorLink
 from scenes.schema import SCENES_DIR, ImagerFault, LidarFault, StarTrackerFault, load_scene
-from sensor_server.app import build_backends
-from sensor_server.daemon import start_in_thread
+
+from .conftest import small_scene  # noqa: E402
 
 SCENE = SCENES_DIR / "test_small.toml"
 FAULT_TYPES = {"camera": ImagerFault, "thermal": ImagerFault, "lidar": LidarFault, "star_tracker": StarTrackerFault}
 
 
 def small():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return load_scene(SCENE)
-
-
-@pytest.fixture(scope="module")
-def sensor_server():
-    base = free_port_block()
-    daemon = start_in_thread(build_backends(small()), base_port=base)
-    try:
-        yield ServerAddress.from_base(f"127.0.0.1:{base}")
-    finally:
-        daemon.stop()
+    return small_scene()
 
 
 def faulted(scene=None, star_tracker_on=False, **faults):

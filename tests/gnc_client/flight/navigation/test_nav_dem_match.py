@@ -384,7 +384,6 @@ def test_the_bias_slot_never_takes_a_sigma_the_fix_would_not_be_used_with():
 
 
 def test_the_bootstrap_scale_scales_only_the_bootstrap_share():
-    from gnc_client.flight.navigation import fusion as FU
     from gnc_client.flight.navigation.dem_match import DemFix
 
     boot = np.diag([4.0, 9.0, 0.25])

@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from gnc_client.flight.navigation import ekf_slam as E
-from gnc_client.flight.navigation import fusion as FU
 from gnc_client.flight.navigation.geometry import quat_to_matrix, so3_log
 from gnc_client.flight.navigation.keys import PseudoLandmark
 

@@ -116,6 +116,11 @@ def test_point_to_plane_icp_recovers_motion():
     assert res.converged
     np.testing.assert_allclose(res.R, R, atol=1e-4)
     np.testing.assert_allclose(res.t, t, atol=2e-2)
+    # the same clouds give the same bytes (why the velocity aid is not open3d's registration_icp,
+    # whose transform changes from run to run)
+    again = point_to_plane_icp(moved, cloud, iterations=30)
+    assert again.R.tobytes() == res.R.tobytes() and again.t.tobytes() == res.t.tobytes()
+    assert again.covariance.tobytes() == res.covariance.tobytes()
 
 
 def test_camera_frames_end_to_end_through_navigator():

@@ -74,6 +74,7 @@ def run_statistics(run_dir, bands_m=DEFAULT_BANDS_M) -> dict:
         "nees_dof": dof,
         "nees_in_band": float(np.mean((nees[ok] >= lo) & (nees[ok] <= hi))) if ok.any() else None,
         "nees_over_band": float(np.mean(nees[ok] > hi)) if ok.any() else None,
+        "longest_above_999_s": _longest_above(np.asarray(traj["t_s"], float), nees, _bound_999(dof)),
         "nav_updates": (data.summary or {}).get("nav_updates"),
         "by_altitude_m": {},
     }
@@ -95,6 +96,25 @@ def run_statistics(run_dir, bands_m=DEFAULT_BANDS_M) -> dict:
     return out
 
 
+def _bound_999(dof: int) -> float:
+    """The NEES's one-sided 99.9 % bound (chi-square with ``dof`` degrees of freedom)."""
+    from scipy.special import gammaincinv
+
+    return float(2.0 * gammaincinv(dof / 2.0, 0.999))
+
+
+def _longest_above(t_s: np.ndarray, nees: np.ndarray, bound: float) -> float:
+    """The longest stretch of consecutive ticks with the NEES above ``bound``, in seconds."""
+    longest, start = 0.0, None
+    for k in np.flatnonzero(np.diff(np.concatenate([[0], (nees > bound).astype(np.int8), [0]]))):
+        if start is None:
+            start = k
+        else:
+            longest = max(longest, float(t_s[k - 1] - t_s[start]) + (float(t_s[1] - t_s[0]) if len(t_s) > 1 else 0.0))
+            start = None
+    return longest
+
+
 def campaign_statistics(run_dirs, min_in_band: float = 0.8, bands_m=DEFAULT_BANDS_M) -> dict:
     runs = [run_statistics(r, bands_m) for r in run_dirs]
     td = np.array([r["position_error_at_touchdown_m"] for r in runs])
@@ -103,7 +123,9 @@ def campaign_statistics(run_dirs, min_in_band: float = 0.8, bands_m=DEFAULT_BAND
     return {
         "runs": runs,
         "n_runs": len(runs),
-        "position_error_at_touchdown_m": {"median": float(np.median(td)), "max": float(td.max())},
+        "position_error_at_touchdown_m": {"median": float(np.median(td)), "p95": float(np.percentile(td, 95)),
+                                          "max": float(td.max())},
+        "longest_above_999_s": max(r["longest_above_999_s"] for r in runs),
         "velocity_error_at_touchdown_m_per_s": {"median": float(np.median(tv)), "max": float(tv.max())},
         "runs_with_nees_in_band_at_least": {"fraction": min_in_band,
                                             "count": int(sum(x is not None and x >= min_in_band for x in inb))},
@@ -117,7 +139,8 @@ def format_table(stats: dict) -> str:
         nb = "n/a" if r["nees_in_band"] is None else f"{100 * r['nees_in_band']:.0f} % (over {100 * r['nees_over_band']:.0f} %)"
         lines.append(f"{r['run']} seed {r['seed']}: touchdown {r['position_error_at_touchdown_m']:.2f} m "
                      f"{r['velocity_error_at_touchdown_m_per_s']:.3f} m/s, max horizontal in flight "
-                     f"{r['max_horizontal_error_in_flight_m']:.1f} m, NEES{r['nees_dof']} in band {nb}")
+                     f"{r['max_horizontal_error_in_flight_m']:.1f} m, NEES{r['nees_dof']} in band {nb}, "
+                     f"longest above its 99.9 % bound {r['longest_above_999_s']:.1f} s")
         for band, b in r["by_altitude_m"].items():
             z = "  ".join(f"{k.removeprefix('rms_z_')} {' '.join(f'{v:.2f}' for v in b[k])}"
                          for k in b if k.startswith("rms_z_"))
@@ -125,7 +148,8 @@ def format_table(stats: dict) -> str:
             lines.append(f"    {band:>9} m: NEES in band {nb:>5}; rms error/sigma (x y z): {z}")
     p, v = stats["position_error_at_touchdown_m"], stats["velocity_error_at_touchdown_m_per_s"]
     k = stats["runs_with_nees_in_band_at_least"]
-    lines.append(f"{stats['n_runs']} runs: touchdown position error median {p['median']:.2f} m, worst {p['max']:.2f} m; "
+    lines.append(f"{stats['n_runs']} runs: touchdown position error median {p['median']:.2f} m, p95 {p['p95']:.2f} m, "
+                 f"worst {p['max']:.2f} m; longest NEES stretch above its 99.9 % bound {stats['longest_above_999_s']:.1f} s; "
                  f"velocity median {v['median']:.3f} m/s, worst {v['max']:.3f} m/s; NEES in band >= "
                  f"{100 * k['fraction']:.0f} % of the flight in {k['count']} of {stats['n_runs']} runs")
     return "\n".join(lines)

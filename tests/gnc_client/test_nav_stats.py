@@ -64,3 +64,16 @@ def test_missing_run_or_column_is_a_clear_error(tmp_path, capsys):
         NS.run_statistics(tmp_path / "run_0000")
     with pytest.raises(SystemExit):
         NS.main(["--min-in-band", "2", str(tmp_path / "run_0000")])
+
+
+def test_the_longest_stretch_above_the_999_bound_is_measured_in_seconds():
+    from gnc_client.report.nav_stats import _bound_999, _longest_above
+
+    assert _bound_999(9) == pytest.approx(27.877, abs=1e-3)      # chi2.ppf(0.999, 9)
+    t = np.arange(20) * 0.1
+    nees = np.full(20, 5.0)
+    nees[3:6] = 40.0           # 3 ticks: 0.3 s
+    nees[10:17] = 30.0         # 7 ticks: 0.7 s
+    assert _longest_above(t, nees, 27.9) == pytest.approx(0.7)
+    assert _longest_above(t, np.full(20, 5.0), 27.9) == 0.0
+    assert _longest_above(t, np.full(20, 99.0), 27.9) == pytest.approx(2.0)

@@ -148,7 +148,7 @@ def test_every_key_carries_a_unit_or_is_dimensionless():
         "retarget_margin", "fissure_contrast", "solar_heating", "scan_dither_max", "camera_variance_max",
         "camera_variance_max_x_median",
         "thermal_variance_max", "plan_thrust_max_fraction", "fill_light_fraction", "mount", "shadow_map_px",
-        "fault", "blind_level",
+        "fault", "blind_level", "site_preference",
     }
     for line in describe_keys():
         key = line.split(":")[0].split(".")[-1].replace("[]", "")

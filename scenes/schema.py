@@ -505,10 +505,10 @@ class Hda:
     scan_dither_max: int = spec(3, lo=1, hi=8,
                                 doc="HDA Lidar mosaic: up to this many x this many scans per cycle, offset by "
                                     "fractions of a beam, where one scan's beams are sparser than the map cells")
-    site_preference: str = spec("room", choices=("room", "nominal"),
-                                doc="how a retarget picks its site: room (the centre of the largest good area) or "
-                                    "nominal (the safe site with min_clearance_m of room nearest the nominal "
-                                    "target, the science site)")
+    site_preference: str = spec("nominal", choices=("room", "nominal"),
+                                doc="how a retarget picks its site: nominal (the safe site with min_clearance_m of "
+                                    "room nearest the nominal target, the science site the landing is for) or room "
+                                    "(the centre of the largest good area)")
     closer_by_m: float = spec(2.0, lo=0.0, hi=1e4,
                               doc="site_preference nominal: a safe target gives way only to a site this much "
                                   "nearer the nominal target")

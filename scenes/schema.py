@@ -245,12 +245,10 @@ FAULT_NEVER_S = 1e9
 
 
 @dataclass(frozen=True)
-class ImagerFault:
-    """A camera or thermal-camera fault: fail (no frames), dropout (frames lost at random), stuck
-    (the last good frame repeated) or blind (a saturated or a black frame)."""
+class _FaultWindow:
+    """What every sensor's fault table shares: its mode (each sensor's own list) and when it acts."""
 
-    mode: str = spec("none", choices=("none", "fail", "dropout", "stuck", "blind"),
-                     doc="none | fail | dropout | stuck | blind")
+    mode: str = spec("none", choices=("none",), doc="none")
     start_s: float = spec(0.0, lo=-1e9, hi=1e9, doc="scene time the fault begins")
     end_s: float = spec(FAULT_NEVER_S, lo=-1e9, hi=1e9, doc="scene time the fault ends (default 1e9: never)")
     start_altitude_m: float = spec(None, lo=0.0, hi=1e6,
@@ -259,45 +257,38 @@ class ImagerFault:
     end_altitude_m: float = spec(None, lo=0.0, hi=1e6,
                                  doc="instead of end_s: the fault ends at the first tick at or below this true "
                                      "height (below start_altitude_m)")
+
+
+@dataclass(frozen=True)
+class ImagerFault(_FaultWindow):
+    """A camera or thermal-camera fault: fail (no frames), dropout (frames lost at random), stuck
+    (the last good frame repeated) or blind (a saturated or a black frame)."""
+
+    mode: str = spec("none", choices=("none", "fail", "dropout", "stuck", "blind"),
+                     doc="none | fail | dropout | stuck | blind")
     dropout_probability: float = spec(0.0, lo=0.0, hi=1.0, doc="mode dropout: the chance that each frame is lost")
     blind_level: str = spec("saturated", choices=("saturated", "black"),
                             doc="mode blind: saturated (into the sun) or black (a shadow the camera sees nothing in)")
 
 
 @dataclass(frozen=True)
-class LidarFault:
+class LidarFault(_FaultWindow):
     """A Lidar fault: fail (no frames: a rangefinder that never came on), dropout, stuck, or bias
     (every range off by bias_m, not announced)."""
 
     mode: str = spec("none", choices=("none", "fail", "dropout", "stuck", "bias"),
                      doc="none | fail | dropout | stuck | bias")
-    start_s: float = spec(0.0, lo=-1e9, hi=1e9, doc="scene time the fault begins")
-    end_s: float = spec(FAULT_NEVER_S, lo=-1e9, hi=1e9, doc="scene time the fault ends (default 1e9: never)")
-    start_altitude_m: float = spec(None, lo=0.0, hi=1e6,
-                                   doc="instead of start_s: the fault acts from the first tick whose true height "
-                                       "above the ground is at or below this")
-    end_altitude_m: float = spec(None, lo=0.0, hi=1e6,
-                                 doc="instead of end_s: the fault ends at the first tick at or below this true "
-                                     "height (below start_altitude_m)")
     dropout_probability: float = spec(0.0, lo=0.0, hi=1.0, doc="mode dropout: the chance that each frame is lost")
     bias_m: float = spec(0.0, lo=-1000.0, hi=1000.0, doc="mode bias: added to every range along its beam")
 
 
 @dataclass(frozen=True)
-class StarTrackerFault:
+class StarTrackerFault(_FaultWindow):
     """A star-tracker fault: fail (no answers), dropout, stuck (the last good attitude repeated) or
     bias (a fixed rotation about the tracker's x axis, across the boresight, not announced)."""
 
     mode: str = spec("none", choices=("none", "fail", "dropout", "stuck", "bias"),
                      doc="none | fail | dropout | stuck | bias")
-    start_s: float = spec(0.0, lo=-1e9, hi=1e9, doc="scene time the fault begins")
-    end_s: float = spec(FAULT_NEVER_S, lo=-1e9, hi=1e9, doc="scene time the fault ends (default 1e9: never)")
-    start_altitude_m: float = spec(None, lo=0.0, hi=1e6,
-                                   doc="instead of start_s: the fault acts from the first tick whose true height "
-                                       "above the ground is at or below this")
-    end_altitude_m: float = spec(None, lo=0.0, hi=1e6,
-                                 doc="instead of end_s: the fault ends at the first tick at or below this true "
-                                     "height (below start_altitude_m)")
     dropout_probability: float = spec(0.0, lo=0.0, hi=1.0, doc="mode dropout: the chance that each answer is lost")
     bias_arcsec: float = spec(0.0, lo=-36000.0, hi=36000.0, doc="mode bias: attitude error across the boresight")
 

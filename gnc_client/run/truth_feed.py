@@ -6,6 +6,7 @@ which holds a tick's row before the plant answers the step. Both give the same f
 """
 from __future__ import annotations
 
+import abc
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +17,9 @@ _WIDTH = len(TRUTH_COLUMNS)
 _ROW_BYTES = 8 * _WIDTH
 
 
-class TruthFeed:
-    """``new_rows()``: the rows logged since the last call; ``all_rows()``: every row of the run."""
+class TruthFeed(abc.ABC):
+    """``new_rows()``: the rows logged since the last call; ``all_rows()``: every row of the run.
+    A subclass says where the rows come from (``_pull``) and where the events are (``_all_events``)."""
 
     def __init__(self):
         self._rows: list[np.ndarray] = []
@@ -29,8 +31,9 @@ class TruthFeed:
         self._given = 0
         self._events_given = 0
 
+    @abc.abstractmethod
     def _all_events(self) -> list:
-        raise NotImplementedError
+        """Every truth-side event of the run so far."""
 
     def new_events(self) -> list:
         """The plant's truth-side events (injected faults) since the last call, for the records."""
@@ -39,8 +42,9 @@ class TruthFeed:
         self._events_given = len(events)
         return out
 
+    @abc.abstractmethod
     def _pull(self) -> None:
-        raise NotImplementedError
+        """Append the rows logged since the last pull to ``self._rows``."""
 
     def new_rows(self) -> np.ndarray:
         self._pull()
